@@ -1,0 +1,541 @@
+//! The per-frame update: features → local map → window → detection → adaptive search → gate.
+
+use nalgebra::Matrix6;
+
+use crate::geometry::{Intrinsics, Pose, Projection};
+use crate::image_features::{ImageConfig, ImageError, ImageFeatures, ImageStats, ImageView};
+use crate::lidar_features::{LidarConfig, LidarFeatures, LidarStats, LineCloud, PointsSoA, ScanError, ScanView};
+use crate::ndt::{Ndt, NdtConfig, NdtError};
+use crate::score::{Stage, WindowFrame};
+use crate::search::{Bounds, Neighbourhood, Searcher, Steps};
+
+/// Every tunable of the estimator, with the values the README's numbers were measured with.
+#[derive(Clone, Debug)]
+pub struct EstimatorConfig {
+    pub image: ImageConfig,
+    pub lidar: LidarConfig,
+    pub ndt: NdtConfig,
+    /// Frames in the causal score window (the paper: 3).
+    pub window: usize,
+    /// Scans merged into the local map by NDT (the current one plus the previous ones; the paper: 3).
+    pub local_map_scans: usize,
+    /// Weight of horizontal line points against vertical ones (the paper: 0.65).
+    pub alpha: f32,
+    pub coarse_steps: Steps,
+    pub coarse_min_steps: Steps,
+    pub fine_steps: Steps,
+    pub fine_min_steps: Steps,
+    /// Iteration cap: neighbour jumps per frame.
+    pub max_moves: usize,
+    /// A point is in the "grey area" when it lands within this many pixels of an image line.
+    pub grey_radius_px: f32,
+    /// Coarse → fine when the share of points in the grey area reaches this…
+    pub grey_enter_fine: f32,
+    /// …and fine → coarse when it falls below this.
+    pub grey_stay_fine: f32,
+    /// Step of the F_c neighbourhood (detection and confidence).
+    pub detection_steps: Steps,
+    /// F_c at or above this: calibrated.
+    pub calibrated_fc: f64,
+    /// A new extrinsic needs at least this F_c to be accepted.
+    pub accept_fc: f64,
+    /// Points kept per window frame (evenly thinned beyond).
+    pub max_points_per_frame: usize,
+    /// Fewer line points than this in view, or fewer image segments: the frame is featureless.
+    pub min_points: usize,
+    pub min_segments: usize,
+    /// Largest scan accepted (points beyond are ignored and counted).
+    pub max_scan_points: usize,
+    /// A larger gap between scans (seconds), or time going backwards, resets the local map.
+    pub max_gap_s: f64,
+    /// The search never leaves this neighbourhood of the initial extrinsic.
+    pub max_offset_deg: f64,
+    pub max_offset_m: f64,
+}
+
+impl Default for EstimatorConfig {
+    fn default() -> Self {
+        EstimatorConfig {
+            image: ImageConfig::default(),
+            lidar: LidarConfig::default(),
+            ndt: NdtConfig::default(),
+            window: 3,
+            local_map_scans: 3,
+            alpha: 0.65,
+            coarse_steps: Steps::deg_m(0.4, 0.04),
+            coarse_min_steps: Steps::deg_m(0.1, 0.01),
+            fine_steps: Steps::deg_m(0.1, 0.01),
+            fine_min_steps: Steps::deg_m(0.025, 0.0025),
+            max_moves: 120,
+            grey_radius_px: 4.0,
+            grey_enter_fine: 0.45,
+            grey_stay_fine: 0.3,
+            detection_steps: Steps::deg_m(0.2, 0.02),
+            calibrated_fc: 0.9,
+            accept_fc: 0.8,
+            max_points_per_frame: 6000,
+            min_points: 40,
+            min_segments: 10,
+            max_scan_points: 300_000,
+            max_gap_s: 0.5,
+            max_offset_deg: 5.0,
+            max_offset_m: 0.25,
+        }
+    }
+}
+
+/// What the estimator says about the calibration after a frame.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CalibrationState {
+    /// The published extrinsic fits the scene (F_c high); nothing to correct.
+    Monitoring,
+    /// A miscalibration is detected and the search has not yet produced an extrinsic that passes the
+    /// gate.
+    Correcting,
+    /// A miscalibration was corrected: a new extrinsic passed the gate with a calibrated F_c.
+    Converged,
+    /// The frame had too few line features (sky, fog, blank image, no discontinuities): no update.
+    Featureless,
+}
+
+impl CalibrationState {
+    pub fn name(self) -> &'static str {
+        match self {
+            CalibrationState::Monitoring => "monitoring",
+            CalibrationState::Correcting => "correcting",
+            CalibrationState::Converged => "converged",
+            CalibrationState::Featureless => "featureless",
+        }
+    }
+}
+
+/// Local-map status of a frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum LocalMapStatus {
+    /// Registered onto the previous scan; `scans` merged.
+    Registered { scans: usize, match_ratio: f64, iterations: usize },
+    /// Started afresh (first frame, time jump, failed registration).
+    Reset(ResetReason),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum ResetReason {
+    FirstScan,
+    TimeBackwards,
+    TimeGap,
+    Registration,
+    Implausible,
+}
+
+/// Everything the estimator reports for one frame.
+#[derive(Clone, Copy, Debug)]
+pub struct FrameReport {
+    pub seq: u64,
+    pub state: CalibrationState,
+    /// The extrinsic to publish after this frame (`T_cam_lidar`).
+    pub extrinsic: Pose,
+    /// Whether this frame produced a new extrinsic (passed the gate).
+    pub updated: bool,
+    /// F_c of the published extrinsic over the window.
+    pub confidence: f64,
+    /// F_c of the previously published extrinsic, before this frame's search.
+    pub confidence_before: f64,
+    /// 6×6 covariance of `[rx, ry, rz, tx, ty, tz]` (rad², m²), camera frame, left perturbation.
+    pub covariance: Matrix6<f64>,
+    pub stage: Stage,
+    pub window_len: usize,
+    pub points_h: usize,
+    pub points_v: usize,
+    pub image: ImageStats,
+    pub lidar: LidarStats,
+    pub local_map: LocalMapStatus,
+    pub moves: usize,
+    pub evaluations: usize,
+    pub grey_share: f32,
+}
+
+/// Why a frame was refused (the estimator's state is unchanged).
+#[derive(Clone, Debug, PartialEq)]
+pub enum UpdateError {
+    Image(ImageError),
+    Scan(ScanError),
+}
+
+impl std::fmt::Display for UpdateError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            UpdateError::Image(e) => write!(f, "image: {e}"),
+            UpdateError::Scan(e) => write!(f, "scan: {e}"),
+        }
+    }
+}
+
+impl std::error::Error for UpdateError {}
+
+/// Lines of one past scan, kept for the local map, with its pose in the odometry frame.
+struct StoredScan {
+    lines: LineCloud,
+    odom: Pose,
+    valid: bool,
+}
+
+/// The online estimator. All buffers are sized in [`Estimator::new`].
+pub struct Estimator {
+    cfg: EstimatorConfig,
+    k: Intrinsics,
+    initial: Pose,
+    accepted: Pose,
+    covariance: Matrix6<f64>,
+    confidence: f64,
+    stage: Stage,
+    correcting: bool,
+    image: ImageFeatures,
+    lidar: LidarFeatures,
+    ndt: Ndt,
+    scans: Vec<StoredScan>,
+    newest_scan: usize,
+    odom: Pose,
+    motion: Pose,
+    last_stamp: Option<f64>,
+    merged: LineCloud,
+    /// `window + 1` slots: the spare receives the incoming frame, so a featureless frame never evicts a
+    /// good one.
+    frames: Vec<WindowFrame>,
+    /// Slot indices of the window, oldest first.
+    order: Vec<usize>,
+    spare: usize,
+    searcher: Searcher,
+    grey_level: f32,
+}
+
+impl Estimator {
+    pub fn new(cfg: EstimatorConfig, k: Intrinsics, initial: Pose) -> Self {
+        let (w, h) = (k.width as usize, k.height as usize);
+        let per_scan = cfg.max_points_per_frame * 2;
+        let scans = (0..cfg.local_map_scans.max(1))
+            .map(|_| StoredScan { lines: LineCloud::with_capacity(per_scan), odom: Pose::identity(), valid: false })
+            .collect();
+        let frames = (0..cfg.window.max(1) + 1).map(|_| WindowFrame::new(w, h, cfg.max_points_per_frame)).collect();
+        let grey_level = (-cfg.grey_radius_px / cfg.image.coarse_tau_px).exp();
+        Estimator {
+            image: ImageFeatures::new(k.width, k.height, cfg.image.clone()),
+            lidar: LidarFeatures::new(cfg.lidar.clone(), cfg.max_scan_points),
+            ndt: Ndt::new(cfg.ndt.clone()),
+            scans,
+            newest_scan: 0,
+            odom: Pose::identity(),
+            motion: Pose::identity(),
+            last_stamp: None,
+            merged: LineCloud::with_capacity(per_scan * cfg.local_map_scans.max(1)),
+            frames,
+            order: Vec::with_capacity(cfg.window.max(1)),
+            spare: 0,
+            searcher: Searcher::new(),
+            grey_level,
+            k,
+            initial,
+            accepted: initial,
+            covariance: Matrix6::identity() * 1e-4,
+            confidence: 0.0,
+            stage: Stage::Coarse,
+            correcting: false,
+            cfg,
+        }
+    }
+
+    pub fn config(&self) -> &EstimatorConfig {
+        &self.cfg
+    }
+
+    pub fn intrinsics(&self) -> &Intrinsics {
+        &self.k
+    }
+
+    /// The extrinsic currently published.
+    pub fn extrinsic(&self) -> Pose {
+        self.accepted
+    }
+
+    /// Restart from a given extrinsic (persisted state), keeping the search bounds of the initial one.
+    pub fn set_extrinsic(&mut self, t: Pose) {
+        self.accepted = t;
+    }
+
+    /// Forget the window and the local map (a seam in the input).
+    pub fn reset(&mut self) {
+        self.order.clear();
+        for s in &mut self.scans {
+            s.valid = false;
+        }
+        self.last_stamp = None;
+        self.ndt.clear_target();
+    }
+
+    /// The line points of the newest window frame (for overlays).
+    pub fn newest_lines(&self) -> Option<(&PointsSoA, &PointsSoA)> {
+        self.order.last().map(|&i| (&self.frames[i].horizontal, &self.frames[i].vertical))
+    }
+
+    /// The kept image segments of the last image.
+    pub fn segments(&self) -> &[[f32; 4]] {
+        self.image.segments()
+    }
+
+    /// One frame: an image and the LiDAR scan taken with it, `stamp_s` the scan time in seconds.
+    pub fn update(
+        &mut self,
+        image: &ImageView<'_>,
+        scan: &ScanView<'_>,
+        stamp_s: f64,
+        seq: u64,
+    ) -> Result<FrameReport, UpdateError> {
+        LidarFeatures::validate(scan).map_err(UpdateError::Scan)?;
+        let spare = self.spare;
+        let (img_res, lidar_res) = {
+            let Estimator { image: imf, frames, lidar, ndt, scans, .. } = self;
+            let WindowFrame { coarse, fine, .. } = &mut frames[spare];
+            let k = self.k;
+            let accepted = self.accepted;
+            let mut local = LocalMapper {
+                lidar,
+                ndt,
+                scans,
+                newest: &mut self.newest_scan,
+                odom: &mut self.odom,
+                motion: &mut self.motion,
+                last_stamp: &mut self.last_stamp,
+                merged: &mut self.merged,
+                max_gap_s: self.cfg.max_gap_s,
+            };
+            rayon::join(|| imf.process(image, coarse, fine), || local.ingest(scan, stamp_s, &k, &accepted))
+        };
+        let image_stats = img_res.map_err(UpdateError::Image)?;
+        let (lidar_stats, local_map) = lidar_res;
+        self.search_stage(seq, image_stats, lidar_stats, local_map)
+    }
+
+    /// Select the frame's points, push it into the window, detect, search, gate.
+    fn search_stage(
+        &mut self,
+        seq: u64,
+        image: ImageStats,
+        lidar: LidarStats,
+        local_map: LocalMapStatus,
+    ) -> Result<FrameReport, UpdateError> {
+        let spare = self.spare;
+        self.select_points(spare);
+        let frame = &mut self.frames[spare];
+        frame.seq = seq;
+        let (nh, nv) = (frame.horizontal.len(), frame.vertical.len());
+        let mut report = FrameReport {
+            seq,
+            state: CalibrationState::Featureless,
+            extrinsic: self.accepted,
+            updated: false,
+            confidence: self.confidence,
+            confidence_before: self.confidence,
+            covariance: self.covariance,
+            stage: self.stage,
+            window_len: self.order.len(),
+            points_h: nh,
+            points_v: nv,
+            image,
+            lidar,
+            local_map,
+            moves: 0,
+            evaluations: 0,
+            grey_share: 0.0,
+        };
+        if nh + nv < self.cfg.min_points || image.segments_kept < self.cfg.min_segments {
+            return Ok(report);
+        }
+        // Push: the spare becomes the newest frame; the evicted oldest becomes the spare.
+        if self.order.len() == self.cfg.window.max(1) {
+            self.spare = self.order.remove(0);
+        } else {
+            self.spare = (0..self.frames.len()).find(|i| *i != spare && !self.order.contains(i)).unwrap_or(spare);
+        }
+        self.order.push(spare);
+        report.window_len = self.order.len();
+
+        let mut window: [&WindowFrame; 8] = [&self.frames[spare]; 8];
+        let n = self.order.len().min(8);
+        for (slot, &i) in window.iter_mut().zip(self.order.iter()) {
+            *slot = &self.frames[i];
+        }
+        let window = &window[..n];
+        let k = self.k;
+        let alpha = self.cfg.alpha;
+
+        // Coarse ↔ fine on the grey-area share of the newest frame.
+        let p = Projection::new(&k, &self.accepted);
+        let grey = window[n - 1].grey_share(&p, Stage::Coarse, self.grey_level);
+        report.grey_share = grey;
+        self.stage = match self.stage {
+            Stage::Coarse if grey >= self.cfg.grey_enter_fine => Stage::Fine,
+            Stage::Fine if grey < self.cfg.grey_stay_fine => Stage::Coarse,
+            s => s,
+        };
+        let stage = self.stage;
+        report.stage = stage;
+
+        let before = self.searcher.neighbourhood(window, &k, &self.accepted, stage, alpha, self.cfg.detection_steps);
+        report.confidence_before = before.fraction_lower;
+        let miscalibrated = before.fraction_lower < self.cfg.calibrated_fc;
+        if miscalibrated {
+            self.correcting = true;
+        }
+
+        let (start, min) = match stage {
+            Stage::Coarse => (self.cfg.coarse_steps, self.cfg.coarse_min_steps),
+            Stage::Fine => (self.cfg.fine_steps, self.cfg.fine_min_steps),
+        };
+        let bounds = Bounds {
+            reference: self.initial,
+            max_rot: self.cfg.max_offset_deg.to_radians(),
+            max_trans: self.cfg.max_offset_m,
+        };
+        let outcome = self.searcher.climb(window, &k, &self.accepted, stage, alpha, start, min, self.cfg.max_moves, &bounds);
+        report.moves = outcome.moves;
+        report.evaluations = outcome.evaluations + 2 * crate::search::NEIGHBOURS;
+
+        let mut published: Neighbourhood = before;
+        if outcome.moves > 0 {
+            let old = Projection::new(&k, &self.accepted);
+            let new = Projection::new(&k, &outcome.pose);
+            let beats_every_frame = window.iter().all(|f| f.score(&new, stage, alpha) > f.score(&old, stage, alpha));
+            let after = self.searcher.neighbourhood(window, &k, &outcome.pose, stage, alpha, self.cfg.detection_steps);
+            if beats_every_frame && after.fraction_lower >= self.cfg.accept_fc {
+                self.accepted = outcome.pose;
+                report.updated = true;
+                published = after;
+            }
+        }
+        self.confidence = published.fraction_lower;
+        self.covariance = published.covariance;
+        let calibrated_now = self.confidence >= self.cfg.calibrated_fc;
+        report.state = if self.correcting && report.updated && calibrated_now {
+            self.correcting = false;
+            CalibrationState::Converged
+        } else if self.correcting {
+            CalibrationState::Correcting
+        } else {
+            CalibrationState::Monitoring
+        };
+        report.extrinsic = self.accepted;
+        report.confidence = self.confidence;
+        report.covariance = self.covariance;
+        Ok(report)
+    }
+
+    /// Copy the merged local map's points that project into the image under the published extrinsic
+    /// into frame `slot`, thinning evenly to the per-frame cap.
+    fn select_points(&mut self, slot: usize) {
+        let p = Projection::new(&self.k, &self.accepted);
+        let (w, h) = (self.k.width as f32, self.k.height as f32);
+        let cap = self.cfg.max_points_per_frame;
+        let frame = &mut self.frames[slot];
+        frame.horizontal.clear();
+        frame.vertical.clear();
+        let total = self.merged.len().max(1);
+        for (src, dst) in [(&self.merged.horizontal, &mut frame.horizontal), (&self.merged.vertical, &mut frame.vertical)] {
+            // Share the cap in proportion to the clouds' sizes.
+            let budget = (cap * src.len()).div_ceil(total).max(1);
+            let stride = src.len().div_ceil(budget).max(1);
+            let m = &p.m;
+            for i in (0..src.len()).step_by(stride) {
+                let (x, y, z) = (src.x[i], src.y[i], src.z[i]);
+                let wz = m[8] * x + m[9] * y + m[10] * z + m[11];
+                if wz < 0.5 {
+                    continue;
+                }
+                let u = (m[0] * x + m[1] * y + m[2] * z + m[3]) / wz;
+                let v = (m[4] * x + m[5] * y + m[6] * z + m[7]) / wz;
+                if u >= 0.0 && v >= 0.0 && u <= w - 1.0 && v <= h - 1.0 {
+                    dst.push([x, y, z]);
+                }
+            }
+        }
+    }
+}
+
+/// The LiDAR half of a frame, split out so it can run beside the image half.
+struct LocalMapper<'a> {
+    lidar: &'a mut LidarFeatures,
+    ndt: &'a mut Ndt,
+    scans: &'a mut Vec<StoredScan>,
+    newest: &'a mut usize,
+    odom: &'a mut Pose,
+    motion: &'a mut Pose,
+    last_stamp: &'a mut Option<f64>,
+    merged: &'a mut LineCloud,
+    max_gap_s: f64,
+}
+
+impl LocalMapper<'_> {
+    fn ingest(&mut self, scan: &ScanView<'_>, stamp_s: f64, k: &Intrinsics, t: &Pose) -> (LidarStats, LocalMapStatus) {
+        let status = self.register(scan, stamp_s);
+        if let LocalMapStatus::Reset(_) = status {
+            for s in self.scans.iter_mut() {
+                s.valid = false;
+            }
+            *self.odom = Pose::identity();
+            *self.motion = Pose::identity();
+        }
+        *self.last_stamp = Some(stamp_s);
+        self.ndt.set_target(scan.points);
+        let slot = (*self.newest + 1) % self.scans.len();
+        *self.newest = slot;
+        let stats = {
+            let s = &mut self.scans[slot];
+            let stats = self.lidar.extract(scan, k, t, &mut s.lines);
+            s.odom = *self.odom;
+            s.valid = true;
+            stats
+        };
+        self.merged.clear();
+        let inv = self.odom.inverse();
+        let mut merged_scans = 0;
+        for s in self.scans.iter().filter(|s| s.valid) {
+            let rel = inv * s.odom;
+            self.merged.horizontal.extend_transformed(&s.lines.horizontal, &rel);
+            self.merged.vertical.extend_transformed(&s.lines.vertical, &rel);
+            merged_scans += 1;
+        }
+        let status = match status {
+            LocalMapStatus::Registered { match_ratio, iterations, .. } => {
+                LocalMapStatus::Registered { scans: merged_scans, match_ratio, iterations }
+            }
+            r => r,
+        };
+        (stats, status)
+    }
+
+    fn register(&mut self, scan: &ScanView<'_>, stamp_s: f64) -> LocalMapStatus {
+        let Some(last) = *self.last_stamp else { return LocalMapStatus::Reset(ResetReason::FirstScan) };
+        if !self.ndt.has_target() {
+            return LocalMapStatus::Reset(ResetReason::FirstScan);
+        }
+        let dt = stamp_s - last;
+        if dt <= 0.0 {
+            return LocalMapStatus::Reset(ResetReason::TimeBackwards);
+        }
+        if dt > self.max_gap_s {
+            return LocalMapStatus::Reset(ResetReason::TimeGap);
+        }
+        match self.ndt.align(scan.points, self.motion) {
+            Ok(r) => {
+                let step = r.transform.translation.vector.norm();
+                // 50 m/s or 15° between two scans is not a vehicle: a false optimum.
+                if step > 50.0 * dt || r.transform.rotation.angle() > 15f64.to_radians() {
+                    return LocalMapStatus::Reset(ResetReason::Implausible);
+                }
+                *self.motion = r.transform;
+                *self.odom *= r.transform;
+                LocalMapStatus::Registered { scans: 0, match_ratio: r.match_ratio, iterations: r.iterations }
+            }
+            Err(NdtError::NoTarget) => LocalMapStatus::Reset(ResetReason::FirstScan),
+            Err(_) => LocalMapStatus::Reset(ResetReason::Registration),
+        }
+    }
+}

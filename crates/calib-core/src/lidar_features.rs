@@ -1,0 +1,606 @@
+//! LiDAR side: range image → horizontal and vertical line points from depth discontinuities →
+//! filter 1 (isolated points) → filter 2 (clusters, short lines).
+//!
+//! "Horizontal" line points lie on horizontal image lines: the depth jumps *across rings* (the top of
+//! a car, the lower edge of a balcony). "Vertical" line points jump *along a ring* (poles, trunks,
+//! building corners). They are kept in separate clouds so the score can weight them (α).
+
+use crate::geometry::{Intrinsics, Pose, Projection};
+
+/// A borrowed LiDAR scan in scan order, points `[x, y, z, intensity]` in the LiDAR frame (metres).
+#[derive(Clone, Copy, Debug)]
+pub struct ScanView<'a> {
+    pub points: &'a [[f32; 4]],
+}
+
+/// How each point's ring (range-image row) is found.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum RingMode {
+    /// From the scan order: a new ring starts where the azimuth wraps (KITTI, most spinning LiDAR
+    /// drivers); the ring count follows from the data. Falls back to elevation when the order is not
+    /// ring-major.
+    ScanOrder,
+    /// Bin the elevation angle into `rings` equal rows between `min_deg` and `max_deg`.
+    Elevation { rings: u32, min_deg: f32, max_deg: f32 },
+}
+
+/// Tunables of the LiDAR side.
+#[derive(Clone, Debug)]
+pub struct LidarConfig {
+    pub ring_mode: RingMode,
+    /// Elevation binning used when the scan order does not give rings.
+    pub fallback_rings: u32,
+    pub fallback_min_deg: f32,
+    pub fallback_max_deg: f32,
+    pub min_range_m: f32,
+    pub max_range_m: f32,
+    /// Along a ring, a neighbour farther by more than this share of the range makes a vertical line
+    /// point (the public code's 1/12).
+    pub vertical_jump_rel: f32,
+    /// Across rings, the same for horizontal line points (1.5× stricter, as in the public code).
+    pub horizontal_jump_rel: f32,
+    /// Filter 1: a candidate survives when one of its neighbours on the adjacent rings is closer than
+    /// `max(neighbour_min_m, neighbour_rel · range)` in 3D.
+    pub neighbour_rel: f32,
+    pub neighbour_min_m: f32,
+    /// Filter 2: clusters with fewer points are dropped.
+    pub min_cluster_points: usize,
+    /// Filter 2: clusters whose projection spans fewer pixels are dropped (the paper's 8 px).
+    pub min_line_px: f32,
+    /// Candidates must project at least this far inside the image (pixels, may be negative to keep
+    /// points just outside).
+    pub image_margin_px: f32,
+}
+
+impl Default for LidarConfig {
+    fn default() -> Self {
+        LidarConfig {
+            ring_mode: RingMode::ScanOrder,
+            fallback_rings: 64,
+            fallback_min_deg: -24.9,
+            fallback_max_deg: 2.0,
+            min_range_m: 2.0,
+            max_range_m: 80.0,
+            vertical_jump_rel: 1.0 / 12.0,
+            horizontal_jump_rel: 1.5 / 12.0,
+            neighbour_rel: 0.03,
+            neighbour_min_m: 0.1,
+            min_cluster_points: 3,
+            min_line_px: 8.0,
+            image_margin_px: -40.0,
+        }
+    }
+}
+
+/// Structure-of-arrays point set, f32, fixed capacity.
+#[derive(Clone, Debug)]
+pub struct PointsSoA {
+    pub x: Vec<f32>,
+    pub y: Vec<f32>,
+    pub z: Vec<f32>,
+}
+
+impl PointsSoA {
+    pub fn with_capacity(n: usize) -> Self {
+        PointsSoA { x: Vec::with_capacity(n), y: Vec::with_capacity(n), z: Vec::with_capacity(n) }
+    }
+    pub fn len(&self) -> usize {
+        self.x.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.x.is_empty()
+    }
+    pub fn clear(&mut self) {
+        self.x.clear();
+        self.y.clear();
+        self.z.clear();
+    }
+    /// Push unless full; returns whether it was stored.
+    #[inline]
+    pub fn push(&mut self, p: [f32; 3]) -> bool {
+        if self.x.len() == self.x.capacity() {
+            return false;
+        }
+        self.x.push(p[0]);
+        self.y.push(p[1]);
+        self.z.push(p[2]);
+        true
+    }
+    pub fn get(&self, i: usize) -> [f32; 3] {
+        [self.x[i], self.y[i], self.z[i]]
+    }
+    /// Append `other` transformed by `t`, as far as capacity allows.
+    pub fn extend_transformed(&mut self, other: &PointsSoA, t: &Pose) {
+        let m = t.to_homogeneous().cast::<f32>();
+        for i in 0..other.len() {
+            let (x, y, z) = (other.x[i], other.y[i], other.z[i]);
+            let p = [
+                m[(0, 0)] * x + m[(0, 1)] * y + m[(0, 2)] * z + m[(0, 3)],
+                m[(1, 0)] * x + m[(1, 1)] * y + m[(1, 2)] * z + m[(1, 3)],
+                m[(2, 0)] * x + m[(2, 1)] * y + m[(2, 2)] * z + m[(2, 3)],
+            ];
+            if !self.push(p) {
+                return;
+            }
+        }
+    }
+}
+
+/// Horizontal and vertical line points of one scan (or a merged local map), LiDAR frame.
+#[derive(Clone, Debug)]
+pub struct LineCloud {
+    pub horizontal: PointsSoA,
+    pub vertical: PointsSoA,
+}
+
+impl LineCloud {
+    pub fn with_capacity(n: usize) -> Self {
+        LineCloud { horizontal: PointsSoA::with_capacity(n), vertical: PointsSoA::with_capacity(n) }
+    }
+    pub fn clear(&mut self) {
+        self.horizontal.clear();
+        self.vertical.clear();
+    }
+    pub fn len(&self) -> usize {
+        self.horizontal.len() + self.vertical.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Counts from one extraction, for logs and the "why no update" state.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct LidarStats {
+    pub points_in: usize,
+    pub points_invalid: usize,
+    pub rings: usize,
+    pub columns: usize,
+    pub in_view: usize,
+    pub candidates_h: usize,
+    pub candidates_v: usize,
+    pub after_filter1: usize,
+    pub kept_h: usize,
+    pub kept_v: usize,
+}
+
+/// Why a scan was refused.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ScanError {
+    /// No finite point at all.
+    Empty,
+    /// Point `index` has a non-finite coordinate.
+    NonFinite { index: usize },
+}
+
+impl std::fmt::Display for ScanError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ScanError::Empty => write!(f, "scan has no points"),
+            ScanError::NonFinite { index } => write!(f, "point {index} has a non-finite coordinate"),
+        }
+    }
+}
+
+impl std::error::Error for ScanError {}
+
+const NONE: u32 = u32::MAX;
+const MAX_RINGS: usize = 256;
+const MAX_COLS: usize = 4096;
+
+/// The LiDAR feature stage; all buffers sized in [`LidarFeatures::new`].
+pub struct LidarFeatures {
+    cfg: LidarConfig,
+    max_points: usize,
+    ring_of: Vec<u16>,
+    ring_elev_sum: Vec<f64>,
+    ring_count: Vec<u32>,
+    ring_rank: Vec<u16>,
+    cell: Vec<u32>,
+    range: Vec<f32>,
+    kind: Vec<u8>,
+    label: Vec<u32>,
+    stack: Vec<u32>,
+    members: Vec<u32>,
+}
+
+const KIND_H: u8 = 1;
+const KIND_V: u8 = 2;
+
+impl LidarFeatures {
+    /// `max_points`: the largest scan expected; larger scans are truncated (and counted).
+    pub fn new(cfg: LidarConfig, max_points: usize) -> Self {
+        let cells = MAX_RINGS * MAX_COLS;
+        LidarFeatures {
+            cfg,
+            max_points,
+            ring_of: vec![0; max_points],
+            ring_elev_sum: vec![0.0; MAX_RINGS],
+            ring_count: vec![0; MAX_RINGS],
+            ring_rank: vec![0; MAX_RINGS],
+            cell: vec![NONE; cells],
+            range: vec![0.0; cells],
+            kind: vec![0; cells],
+            label: vec![NONE; cells],
+            stack: Vec::with_capacity(cells),
+            members: Vec::with_capacity(cells),
+        }
+    }
+
+    pub fn config(&self) -> &LidarConfig {
+        &self.cfg
+    }
+
+    /// Check a scan: every coordinate finite, at least one point.
+    pub fn validate(scan: &ScanView<'_>) -> Result<(), ScanError> {
+        if scan.points.is_empty() {
+            return Err(ScanError::Empty);
+        }
+        for (i, p) in scan.points.iter().enumerate() {
+            if !(p[0].is_finite() && p[1].is_finite() && p[2].is_finite()) {
+                return Err(ScanError::NonFinite { index: i });
+            }
+        }
+        Ok(())
+    }
+
+    /// Extract line points of `scan` that project into the camera under `t_cam_lidar`, into `out`.
+    pub fn extract(
+        &mut self,
+        scan: &ScanView<'_>,
+        k: &Intrinsics,
+        t_cam_lidar: &Pose,
+        out: &mut LineCloud,
+    ) -> LidarStats {
+        out.clear();
+        let pts = &scan.points[..scan.points.len().min(self.max_points)];
+        let mut stats = LidarStats { points_in: scan.points.len(), ..Default::default() };
+        let (rings, cols) = self.assign_rings(pts);
+        stats.rings = rings;
+        stats.columns = cols;
+        if rings < 2 || cols < 8 {
+            return stats;
+        }
+        let proj = Projection::new(k, t_cam_lidar);
+        let m = &proj.m;
+        let margin = self.cfg.image_margin_px;
+        let (wf, hf) = (k.width as f32, k.height as f32);
+        let ncells = rings * cols;
+        self.cell[..ncells].fill(NONE);
+        self.kind[..ncells].fill(0);
+        self.label[..ncells].fill(NONE);
+        let two_pi = std::f32::consts::TAU;
+        for (i, p) in pts.iter().enumerate() {
+            let (x, y, z) = (p[0], p[1], p[2]);
+            if !(x.is_finite() && y.is_finite() && z.is_finite()) {
+                stats.points_invalid += 1;
+                continue;
+            }
+            let r = (x * x + y * y + z * z).sqrt();
+            if r < self.cfg.min_range_m || r > self.cfg.max_range_m {
+                continue;
+            }
+            // Only the camera's view: a point whose projection is far outside the image never scores.
+            let w = m[8] * x + m[9] * y + m[10] * z + m[11];
+            if w < 0.5 {
+                continue;
+            }
+            let u = (m[0] * x + m[1] * y + m[2] * z + m[3]) / w;
+            let v = (m[4] * x + m[5] * y + m[6] * z + m[7]) / w;
+            if u < margin || v < margin || u > wf - 1.0 - margin || v > hf - 1.0 - margin {
+                continue;
+            }
+            stats.in_view += 1;
+            let row = self.ring_rank[self.ring_of[i] as usize] as usize;
+            let az = y.atan2(x);
+            let col = ((((az + std::f32::consts::PI) / two_pi) * cols as f32) as usize).min(cols - 1);
+            let c = row * cols + col;
+            if self.cell[c] == NONE || r < self.range[c] {
+                self.cell[c] = i as u32;
+                self.range[c] = r;
+            }
+        }
+        self.detect_candidates(rings, cols, &mut stats);
+        self.filter_isolated(pts, rings, cols, &mut stats);
+        self.cluster_and_emit(pts, rings, cols, &proj, out, &mut stats);
+        stats
+    }
+
+    /// Rings from the scan order (or elevation); fills `ring_of` and `ring_rank` (row of each ring,
+    /// rows sorted from the highest elevation down). Returns `(rings, columns)`.
+    fn assign_rings(&mut self, pts: &[[f32; 4]]) -> (usize, usize) {
+        let n = pts.len();
+        if n < 16 {
+            return (0, 0);
+        }
+        let mut rings = 0;
+        if self.cfg.ring_mode == RingMode::ScanOrder {
+            rings = self.rings_from_order(pts);
+        }
+        if rings < 2 {
+            let (count, lo, hi) = match self.cfg.ring_mode {
+                RingMode::Elevation { rings, min_deg, max_deg } => (rings, min_deg, max_deg),
+                RingMode::ScanOrder => {
+                    (self.cfg.fallback_rings, self.cfg.fallback_min_deg, self.cfg.fallback_max_deg)
+                }
+            };
+            rings = self.rings_from_elevation(pts, count as usize, lo, hi);
+        }
+        // Sort rings by mean elevation, highest first.
+        self.ring_elev_sum[..rings].fill(0.0);
+        self.ring_count[..rings].fill(0);
+        for (i, p) in pts.iter().enumerate() {
+            let e = p[2].atan2((p[0] * p[0] + p[1] * p[1]).sqrt());
+            if e.is_finite() {
+                let r = self.ring_of[i] as usize;
+                self.ring_elev_sum[r] += e as f64;
+                self.ring_count[r] += 1;
+            }
+        }
+        let mut order = [0u16; MAX_RINGS];
+        for (i, o) in order.iter_mut().enumerate().take(rings) {
+            *o = i as u16;
+        }
+        let mean = |r: usize, s: &Self| {
+            if s.ring_count[r] == 0 { f64::NEG_INFINITY } else { s.ring_elev_sum[r] / s.ring_count[r] as f64 }
+        };
+        order[..rings].sort_unstable_by(|&a, &b| mean(b as usize, self).total_cmp(&mean(a as usize, self)));
+        for (row, &ring) in order[..rings].iter().enumerate() {
+            self.ring_rank[ring as usize] = row as u16;
+        }
+        // One column per point of the median ring: the sensor's own azimuth resolution.
+        let mut per_ring = [0u32; MAX_RINGS];
+        per_ring[..rings].copy_from_slice(&self.ring_count[..rings]);
+        per_ring[..rings].sort_unstable();
+        let median = per_ring[rings / 2] as usize;
+        let cols = median.clamp(64, MAX_COLS);
+        let cols = if cols * rings > MAX_RINGS * MAX_COLS { MAX_RINGS * MAX_COLS / rings } else { cols };
+        (rings, cols)
+    }
+
+    fn rings_from_order(&mut self, pts: &[[f32; 4]]) -> usize {
+        // Direction of rotation: the sign most small azimuth steps share.
+        let mut votes = 0i64;
+        let mut prev = f32::NAN;
+        for p in pts.iter().take(4000) {
+            let az = p[1].atan2(p[0]);
+            let d = az - prev;
+            if d.abs() < 0.1 {
+                votes += if d > 0.0 { 1 } else { -1 };
+            }
+            prev = az;
+        }
+        let dir = if votes >= 0 { 1.0f32 } else { -1.0 };
+        let mut ring = 0usize;
+        let mut prev = f32::NAN;
+        for (i, p) in pts.iter().enumerate() {
+            let az = p[1].atan2(p[0]);
+            if (az - prev) * dir < -std::f32::consts::PI {
+                ring += 1;
+                if ring >= MAX_RINGS {
+                    return 0;
+                }
+            }
+            if az.is_finite() {
+                prev = az;
+            }
+            self.ring_of[i] = ring as u16;
+        }
+        let rings = ring + 1;
+        // A ring-major scan has a few hundred points per ring at least; anything else is not one.
+        if rings < 4 || pts.len() / rings < 100 {
+            return 0;
+        }
+        rings
+    }
+
+    fn rings_from_elevation(&mut self, pts: &[[f32; 4]], rings: usize, lo_deg: f32, hi_deg: f32) -> usize {
+        let rings = rings.clamp(2, MAX_RINGS);
+        let (lo, hi) = (lo_deg.to_radians(), hi_deg.to_radians());
+        let span = (hi - lo).max(1e-3);
+        for (i, p) in pts.iter().enumerate() {
+            let e = p[2].atan2((p[0] * p[0] + p[1] * p[1]).sqrt());
+            let r = (((e - lo) / span) * (rings as f32 - 1.0)).round();
+            self.ring_of[i] = if r.is_finite() { r.clamp(0.0, rings as f32 - 1.0) as u16 } else { 0 };
+        }
+        rings
+    }
+
+    /// Nearest valid cell along the ring within two columns, on one side.
+    #[inline]
+    fn ring_neighbour(&self, row: usize, col: usize, cols: usize, step: isize) -> Option<f32> {
+        for k in 1..=2isize {
+            let c = col as isize + step * k;
+            if c < 0 || c >= cols as isize {
+                return None;
+            }
+            let idx = row * cols + c as usize;
+            if self.cell[idx] != NONE {
+                return Some(self.range[idx]);
+            }
+        }
+        None
+    }
+
+    /// Nearest valid cell on an adjacent ring within one column.
+    #[inline]
+    fn cross_neighbour(&self, row: usize, col: usize, rings: usize, cols: usize, step: isize) -> Option<f32> {
+        let r = row as isize + step;
+        if r < 0 || r >= rings as isize {
+            return None;
+        }
+        let base = r as usize * cols;
+        let mut best: Option<f32> = None;
+        for dc in [0isize, -1, 1] {
+            let c = col as isize + dc;
+            if c < 0 || c >= cols as isize {
+                continue;
+            }
+            let idx = base + c as usize;
+            if self.cell[idx] != NONE {
+                // The closest in range wins: a jump is only real when every nearby cell is far.
+                best = Some(best.map_or(self.range[idx], |b: f32| b.min(self.range[idx])));
+            }
+        }
+        best
+    }
+
+    fn detect_candidates(&mut self, rings: usize, cols: usize, stats: &mut LidarStats) {
+        let (tv, th) = (self.cfg.vertical_jump_rel, self.cfg.horizontal_jump_rel);
+        for row in 0..rings {
+            for col in 0..cols {
+                let idx = row * cols + col;
+                if self.cell[idx] == NONE {
+                    continue;
+                }
+                let r = self.range[idx];
+                let mut kind = 0u8;
+                let jump_v = |n: Option<f32>| n.is_some_and(|rn| rn - r > r * tv);
+                if jump_v(self.ring_neighbour(row, col, cols, -1)) || jump_v(self.ring_neighbour(row, col, cols, 1)) {
+                    kind |= KIND_V;
+                }
+                let jump_h = |n: Option<f32>| n.is_some_and(|rn| rn - r > r * th);
+                if jump_h(self.cross_neighbour(row, col, rings, cols, -1))
+                    || jump_h(self.cross_neighbour(row, col, rings, cols, 1))
+                {
+                    kind |= KIND_H;
+                }
+                if kind & KIND_H != 0 {
+                    stats.candidates_h += 1;
+                }
+                if kind & KIND_V != 0 {
+                    stats.candidates_v += 1;
+                }
+                self.kind[idx] = kind;
+            }
+        }
+    }
+
+    /// Filter 1: drop a candidate when every point on the rings above and below it (the 8-neighbourhood
+    /// less the two cells of its own ring, which always include the far side of its own jump) is
+    /// farther than the threshold. Ground points at a cross-ring jump and lone returns fall here.
+    fn filter_isolated(&mut self, pts: &[[f32; 4]], rings: usize, cols: usize, stats: &mut LidarStats) {
+        for row in 0..rings {
+            for col in 0..cols {
+                let idx = row * cols + col;
+                if self.kind[idx] == 0 {
+                    continue;
+                }
+                let p = pts[self.cell[idx] as usize];
+                let r = self.range[idx];
+                let thr = self.cfg.neighbour_min_m.max(self.cfg.neighbour_rel * r);
+                let thr2 = thr * thr;
+                let mut near = false;
+                'outer: for dr in [-1isize, 1] {
+                    let rr = row as isize + dr;
+                    if rr < 0 || rr >= rings as isize {
+                        continue;
+                    }
+                    for dc in -1isize..=1 {
+                        let cc = col as isize + dc;
+                        if cc < 0 || cc >= cols as isize {
+                            continue;
+                        }
+                        let n = self.cell[rr as usize * cols + cc as usize];
+                        if n == NONE {
+                            continue;
+                        }
+                        let q = pts[n as usize];
+                        let d2 = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
+                        if d2 < thr2 {
+                            near = true;
+                            break 'outer;
+                        }
+                    }
+                }
+                if near {
+                    stats.after_filter1 += 1;
+                } else {
+                    self.kind[idx] = 0;
+                }
+            }
+        }
+    }
+
+    /// Filter 2: connected components of same-kind candidates (8-neighbourhood, one empty cell of
+    /// slack, 3D gap test); small clusters and clusters spanning fewer than `min_line_px` pixels go.
+    fn cluster_and_emit(
+        &mut self,
+        pts: &[[f32; 4]],
+        rings: usize,
+        cols: usize,
+        proj: &Projection,
+        out: &mut LineCloud,
+        stats: &mut LidarStats,
+    ) {
+        let m = &proj.m;
+        for kind in [KIND_H, KIND_V] {
+            self.label[..rings * cols].fill(NONE);
+            let mut next_label = 0u32;
+            for start in 0..rings * cols {
+                if self.kind[start] & kind == 0 || self.label[start] != NONE {
+                    continue;
+                }
+                self.stack.clear();
+                self.members.clear();
+                self.stack.push(start as u32);
+                self.label[start] = next_label;
+                while let Some(cur) = self.stack.pop() {
+                    self.members.push(cur);
+                    let (row, col) = (cur as usize / cols, cur as usize % cols);
+                    let p = pts[self.cell[cur as usize] as usize];
+                    let r = self.range[cur as usize];
+                    let gap = (0.3f32).max(0.05 * r);
+                    for dr in -2isize..=2 {
+                        for dc in -2isize..=2 {
+                            if dr == 0 && dc == 0 {
+                                continue;
+                            }
+                            let (rr, cc) = (row as isize + dr, col as isize + dc);
+                            if rr < 0 || cc < 0 || rr >= rings as isize || cc >= cols as isize {
+                                continue;
+                            }
+                            let n = rr as usize * cols + cc as usize;
+                            if self.kind[n] & kind == 0 || self.label[n] != NONE {
+                                continue;
+                            }
+                            let q = pts[self.cell[n] as usize];
+                            let d2 = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
+                            if d2 < gap * gap {
+                                self.label[n] = next_label;
+                                self.stack.push(n as u32);
+                            }
+                        }
+                    }
+                }
+                next_label += 1;
+                if self.members.len() < self.cfg.min_cluster_points {
+                    continue;
+                }
+                // Projected extent of the cluster.
+                let (mut umin, mut umax, mut vmin, mut vmax) = (f32::MAX, f32::MIN, f32::MAX, f32::MIN);
+                for &c in &self.members {
+                    let p = pts[self.cell[c as usize] as usize];
+                    let w = m[8] * p[0] + m[9] * p[1] + m[10] * p[2] + m[11];
+                    let u = (m[0] * p[0] + m[1] * p[1] + m[2] * p[2] + m[3]) / w;
+                    let v = (m[4] * p[0] + m[5] * p[1] + m[6] * p[2] + m[7]) / w;
+                    umin = umin.min(u);
+                    umax = umax.max(u);
+                    vmin = vmin.min(v);
+                    vmax = vmax.max(v);
+                }
+                let extent = ((umax - umin).powi(2) + (vmax - vmin).powi(2)).sqrt();
+                if extent < self.cfg.min_line_px {
+                    continue;
+                }
+                let dst = if kind == KIND_H { &mut out.horizontal } else { &mut out.vertical };
+                for &c in &self.members {
+                    let p = pts[self.cell[c as usize] as usize];
+                    dst.push([p[0], p[1], p[2]]);
+                }
+            }
+        }
+        stats.kept_h = out.horizontal.len();
+        stats.kept_v = out.vertical.len();
+    }
+}

@@ -1,0 +1,158 @@
+//! The alignment score of a candidate extrinsic over the causal window.
+//!
+//! Per frame: `S_f = α · mean_h M(π(T·p)) + (1 − α) · mean_v M(π(T·p))`, with `M` the frame's score map
+//! (bilinear), `π` the pinhole projection. The means run over a point set fixed when the frame entered
+//! the window (points inside the image under the extrinsic of that moment), so a candidate that pushes
+//! points out of the image or behind the camera scores zero for them: it cannot win by hiding points.
+//! The window score is the sum over the frames.
+
+use crate::geometry::Projection;
+use crate::image_features::ScoreMap;
+use crate::lidar_features::PointsSoA;
+
+/// Which map a score reads.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stage {
+    Coarse,
+    Fine,
+}
+
+impl Stage {
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Coarse => "coarse",
+            Stage::Fine => "fine",
+        }
+    }
+}
+
+/// One frame of the window: its two maps and its line points (LiDAR frame of that scan).
+#[derive(Clone, Debug)]
+pub struct WindowFrame {
+    pub coarse: ScoreMap,
+    pub fine: ScoreMap,
+    pub horizontal: PointsSoA,
+    pub vertical: PointsSoA,
+    /// Caller's sequence number of the LiDAR scan.
+    pub seq: u64,
+}
+
+impl WindowFrame {
+    pub fn new(width: usize, height: usize, max_points: usize) -> Self {
+        WindowFrame {
+            coarse: ScoreMap::new(width, height),
+            fine: ScoreMap::new(width, height),
+            horizontal: PointsSoA::with_capacity(max_points),
+            vertical: PointsSoA::with_capacity(max_points),
+            seq: 0,
+        }
+    }
+
+    pub fn map(&self, stage: Stage) -> &ScoreMap {
+        match stage {
+            Stage::Coarse => &self.coarse,
+            Stage::Fine => &self.fine,
+        }
+    }
+
+    /// `S_f` for one projection.
+    #[inline]
+    pub fn score(&self, proj: &Projection, stage: Stage, alpha: f32) -> f32 {
+        let map = self.map(stage);
+        let (nh, nv) = (self.horizontal.len(), self.vertical.len());
+        let mh = if nh > 0 { sum_cloud(map, &self.horizontal, proj) / nh as f32 } else { 0.0 };
+        let mv = if nv > 0 { sum_cloud(map, &self.vertical, proj) / nv as f32 } else { 0.0 };
+        match (nh > 0, nv > 0) {
+            (true, true) => alpha * mh + (1.0 - alpha) * mv,
+            (true, false) => mh,
+            (false, true) => mv,
+            (false, false) => 0.0,
+        }
+    }
+
+    /// Share of the frame's points that project within the "grey area" of `map` (value at least
+    /// `level`, i.e. near an image line).
+    pub fn grey_share(&self, proj: &Projection, stage: Stage, level: f32) -> f32 {
+        let map = self.map(stage);
+        let mut near = 0usize;
+        let n = self.horizontal.len() + self.vertical.len();
+        for cloud in [&self.horizontal, &self.vertical] {
+            for_each_projection(cloud, proj, |u, v| {
+                if map.sample(u, v) >= level {
+                    near += 1;
+                }
+            });
+        }
+        if n == 0 { 0.0 } else { near as f32 / n as f32 }
+    }
+}
+
+#[inline(always)]
+fn for_each_projection(cloud: &PointsSoA, proj: &Projection, mut f: impl FnMut(f32, f32)) {
+    let m = &proj.m;
+    for i in 0..cloud.len() {
+        let (x, y, z) = (cloud.x[i], cloud.y[i], cloud.z[i]);
+        let w = m[8] * x + m[9] * y + m[10] * z + m[11];
+        // Behind or at the camera: no score (and no division blow-up).
+        if w > 0.1 {
+            let inv = 1.0 / w;
+            f((m[0] * x + m[1] * y + m[2] * z + m[3]) * inv, (m[4] * x + m[5] * y + m[6] * z + m[7]) * inv);
+        }
+    }
+}
+
+/// Σ M(π(T·p)) over a cloud; the hot loop of the search.
+#[inline]
+pub fn sum_cloud(map: &ScoreMap, cloud: &PointsSoA, proj: &Projection) -> f32 {
+    let mut s = 0.0f32;
+    for_each_projection(cloud, proj, |u, v| s += map.sample(u, v));
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::{Intrinsics, Pose};
+
+    fn frame_with_line() -> (WindowFrame, Intrinsics) {
+        let k = Intrinsics { fx: 500.0, fy: 500.0, cx: 50.0, cy: 50.0, width: 100, height: 100 };
+        let mut f = WindowFrame::new(100, 100, 64);
+        // A vertical image line at u = 50 on both maps.
+        for y in 0..100 {
+            for x in 0..100 {
+                let d = (x as f32 - 50.0).abs();
+                f.fine.data[y * 100 + x] = (-d * d / 8.0).exp();
+                f.coarse.data[y * 100 + x] = (-d / 10.0).exp();
+            }
+        }
+        for i in 0..10 {
+            f.vertical.push([0.0, i as f32 * 0.1 - 0.5, 10.0]);
+        }
+        (f, k)
+    }
+
+    #[test]
+    fn aligned_beats_shifted_and_hidden_points_count_zero() {
+        let (f, k) = frame_with_line();
+        let at = f.score(&Projection::new(&k, &Pose::identity()), Stage::Fine, 0.65);
+        assert!((at - 1.0).abs() < 1e-4, "aligned score {at}");
+        let shifted = Pose::translation(0.02, 0.0, 0.0);
+        let s = f.score(&Projection::new(&k, &shifted), Stage::Fine, 0.65);
+        assert!(s < at && s > 0.0);
+        // Moving every point behind the camera must not raise the score.
+        let behind = Pose::translation(0.0, 0.0, -20.0);
+        assert_eq!(f.score(&Projection::new(&k, &behind), Stage::Fine, 0.65), 0.0);
+        // Far outside the image: zero as well.
+        let out = Pose::translation(50.0, 0.0, 0.0);
+        assert_eq!(f.score(&Projection::new(&k, &out), Stage::Coarse, 0.65), 0.0);
+    }
+
+    #[test]
+    fn grey_share_counts_points_near_lines() {
+        let (f, k) = frame_with_line();
+        let p = Projection::new(&k, &Pose::identity());
+        assert_eq!(f.grey_share(&p, Stage::Fine, 0.5), 1.0);
+        let far = Projection::new(&k, &Pose::translation(0.5, 0.0, 0.0));
+        assert_eq!(f.grey_share(&far, Stage::Fine, 0.5), 0.0);
+    }
+}

@@ -1,0 +1,328 @@
+//! Adaptive 6-DoF search over the 3⁶ − 1 = 728 neighbours, Levinson & Thrun's F_c, and a quadratic
+//! fit of the score surface for the covariance.
+
+use nalgebra::{Matrix6, SMatrix, SVector, SymmetricEigen, Vector6};
+use rayon::prelude::*;
+
+use crate::geometry::{Delta, Intrinsics, Pose, Projection, perturb, pose_delta};
+use crate::score::{Stage, WindowFrame};
+
+/// Number of neighbours of a pose on the 6-D grid.
+pub const NEIGHBOURS: usize = 728;
+
+/// Steps of one search level: rotation (radians) and translation (metres).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Steps {
+    pub rot: f64,
+    pub trans: f64,
+}
+
+impl Steps {
+    pub fn deg_m(rot_deg: f64, trans_m: f64) -> Self {
+        Steps { rot: rot_deg.to_radians(), trans: trans_m }
+    }
+    fn scaled(&self, f: f64) -> Self {
+        Steps { rot: self.rot * f, trans: self.trans * f }
+    }
+    fn delta(&self, o: &[i8; 6]) -> Delta {
+        Delta::new(
+            o[0] as f64 * self.rot,
+            o[1] as f64 * self.rot,
+            o[2] as f64 * self.rot,
+            o[3] as f64 * self.trans,
+            o[4] as f64 * self.trans,
+            o[5] as f64 * self.trans,
+        )
+    }
+}
+
+/// Bounds the search never leaves, around a reference (the initial extrinsic): mounts drift by
+/// fractions of a degree and centimetres, so an optimum metres away is the score being gamed.
+#[derive(Clone, Copy, Debug)]
+pub struct Bounds {
+    pub reference: Pose,
+    pub max_rot: f64,
+    pub max_trans: f64,
+}
+
+impl Bounds {
+    pub fn contains(&self, t: &Pose) -> bool {
+        let d = pose_delta(&(t * self.reference.inverse()));
+        d.fixed_rows::<3>(0).norm() <= self.max_rot && d.fixed_rows::<3>(3).norm() <= self.max_trans
+    }
+}
+
+/// What a search did.
+#[derive(Clone, Copy, Debug)]
+pub struct SearchOutcome {
+    pub pose: Pose,
+    pub score: f64,
+    pub start_score: f64,
+    pub moves: usize,
+    pub evaluations: usize,
+    pub hit_iteration_cap: bool,
+}
+
+/// Evaluates candidates over the window; owns the neighbour table and result buffers.
+pub struct Searcher {
+    offsets: Vec<[i8; 6]>,
+    scores: Vec<f64>,
+    poses: Vec<Pose>,
+    fit_inv: SMatrix<f64, 28, 28>,
+    fit_rhs: SVector<f64, 28>,
+    features: Vec<[f64; 28]>,
+}
+
+/// Candidates evaluated together: the first better one within a block wins, in the fixed order.
+const BLOCK: usize = 52;
+
+impl Default for Searcher {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Searcher {
+    pub fn new() -> Self {
+        let mut offsets = Vec::with_capacity(NEIGHBOURS);
+        for code in 0..729usize {
+            let mut o = [0i8; 6];
+            let mut c = code;
+            for v in o.iter_mut() {
+                *v = (c % 3) as i8 - 1;
+                c /= 3;
+            }
+            if o.iter().any(|&v| v != 0) {
+                offsets.push(o);
+            }
+        }
+        // Single-axis moves first, then pairs, …: "first better" then behaves like coordinate descent
+        // before it tries diagonal moves.
+        offsets.sort_by_key(|o| o.iter().filter(|&&v| v != 0).count());
+        let mut features = Vec::with_capacity(729);
+        features.push(quad_features(&[0; 6]));
+        features.extend(offsets.iter().map(quad_features));
+        let mut a = SMatrix::<f64, 28, 28>::zeros();
+        for f in &features {
+            let v = SVector::<f64, 28>::from_row_slice(f);
+            a += v * v.transpose();
+        }
+        // The full 3⁶ grid determines a 6-D quadratic (three levels per axis), so this is invertible.
+        let fit_inv = a.try_inverse().unwrap_or_else(SMatrix::identity);
+        Searcher {
+            offsets,
+            scores: vec![0.0; NEIGHBOURS],
+            poses: vec![Pose::identity(); NEIGHBOURS],
+            fit_inv,
+            fit_rhs: SVector::zeros(),
+            features,
+        }
+    }
+
+    /// Window score of one pose.
+    pub fn window_score(frames: &[&WindowFrame], k: &Intrinsics, t: &Pose, stage: Stage, alpha: f32) -> f64 {
+        let p = Projection::new(k, t);
+        frames.iter().map(|f| f.score(&p, stage, alpha) as f64).sum()
+    }
+
+    /// Scores of neighbours `range` of `center` into `self.scores[range]` (out-of-bounds ones get −∞).
+    fn evaluate(
+        &mut self,
+        frames: &[&WindowFrame],
+        k: &Intrinsics,
+        center: &Pose,
+        steps: Steps,
+        range: std::ops::Range<usize>,
+        stage: Stage,
+        alpha: f32,
+        bounds: Option<&Bounds>,
+    ) {
+        let offsets = &self.offsets[range.clone()];
+        let poses = &mut self.poses[range.clone()];
+        for (p, o) in poses.iter_mut().zip(offsets) {
+            *p = perturb(center, &steps.delta(o));
+        }
+        let poses = &self.poses[range.clone()];
+        self.scores[range].par_iter_mut().zip(poses.par_iter()).for_each(|(s, p)| {
+            *s = if bounds.is_none_or(|b| b.contains(p)) {
+                Self::window_score(frames, k, p, stage, alpha)
+            } else {
+                f64::NEG_INFINITY
+            };
+        });
+    }
+
+    /// Hill-climb from `start`: scan the neighbours in order, jump to the first better one and restart
+    /// there; when none is better, halve the steps down to `min_steps`; stop there or after
+    /// `max_moves` jumps.
+    #[allow(clippy::too_many_arguments)]
+    pub fn climb(
+        &mut self,
+        frames: &[&WindowFrame],
+        k: &Intrinsics,
+        start: &Pose,
+        stage: Stage,
+        alpha: f32,
+        start_steps: Steps,
+        min_steps: Steps,
+        max_moves: usize,
+        bounds: &Bounds,
+    ) -> SearchOutcome {
+        let mut center = *start;
+        let start_score = Self::window_score(frames, k, &center, stage, alpha);
+        let mut best = start_score;
+        let mut steps = start_steps;
+        let mut moves = 0;
+        let mut evaluations = 1;
+        let mut capped = false;
+        // Improvements smaller than this are float noise, not signal.
+        let eps = 1e-7 * frames.len().max(1) as f64;
+        'levels: loop {
+            let mut moved = true;
+            while moved {
+                moved = false;
+                let mut b = 0;
+                while b < NEIGHBOURS {
+                    let end = (b + BLOCK).min(NEIGHBOURS);
+                    self.evaluate(frames, k, &center, steps, b..end, stage, alpha, Some(bounds));
+                    evaluations += end - b;
+                    if let Some(i) = (b..end).find(|&i| self.scores[i] > best + eps) {
+                        center = self.poses[i];
+                        best = self.scores[i];
+                        moves += 1;
+                        moved = true;
+                        if moves >= max_moves {
+                            capped = true;
+                            break 'levels;
+                        }
+                        break;
+                    }
+                    b = end;
+                }
+            }
+            if steps.rot <= min_steps.rot * 1.0001 && steps.trans <= min_steps.trans * 1.0001 {
+                break;
+            }
+            steps = Steps { rot: (steps.rot * 0.5).max(min_steps.rot), trans: (steps.trans * 0.5).max(min_steps.trans) };
+        }
+        SearchOutcome { pose: center, score: best, start_score, moves, evaluations, hit_iteration_cap: capped }
+    }
+
+    /// Levinson & Thrun's F_c: the share of the 728 neighbours at `steps` that score lower than
+    /// `center`, plus a quadratic fit of those 729 scores (the neighbour scores stay in the searcher
+    /// for [`Searcher::covariance`]).
+    pub fn neighbourhood(
+        &mut self,
+        frames: &[&WindowFrame],
+        k: &Intrinsics,
+        center: &Pose,
+        stage: Stage,
+        alpha: f32,
+        steps: Steps,
+    ) -> Neighbourhood {
+        let c = Self::window_score(frames, k, center, stage, alpha);
+        self.evaluate(frames, k, center, steps, 0..NEIGHBOURS, stage, alpha, None);
+        let lower = self.scores.iter().filter(|&&s| s < c).count();
+        let best = self.scores.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let best_index = self.scores.iter().position(|&s| s == best).unwrap_or(0);
+        let covariance = self.fit(c, steps);
+        Neighbourhood {
+            center_score: c,
+            fraction_lower: lower as f64 / NEIGHBOURS as f64,
+            best_neighbour_score: best,
+            best_neighbour: perturb(center, &steps.delta(&self.offsets[best_index])),
+            covariance,
+            steps,
+        }
+    }
+
+    /// Quadratic fit `s ≈ c + gᵀx + ½ xᵀHx` over the 3⁶ grid (x in step units), then the covariance
+    /// `Σ = 2 σ_res (−H)⁻¹` in physical units: the region where the fitted score falls by the fit's
+    /// residual noise. Flat or upward-curved directions get a large, clamped variance.
+    fn fit(&mut self, center_score: f64, steps: Steps) -> Matrix6<f64> {
+        self.fit_rhs.fill(0.0);
+        let mut all = [0.0f64; 729];
+        all[0] = center_score;
+        all[1..].copy_from_slice(&self.scores);
+        for (f, &s) in self.features.iter().zip(all.iter()) {
+            for (j, fj) in f.iter().enumerate() {
+                self.fit_rhs[j] += fj * s;
+            }
+        }
+        let coef = self.fit_inv * self.fit_rhs;
+        let mut h = Matrix6::zeros();
+        let mut idx = 7;
+        for i in 0..6 {
+            for j in i..6 {
+                if i == j {
+                    h[(i, i)] = 2.0 * coef[idx];
+                } else {
+                    h[(i, j)] = coef[idx];
+                    h[(j, i)] = coef[idx];
+                }
+                idx += 1;
+            }
+        }
+        let mut ss = 0.0;
+        for (f, &s) in self.features.iter().zip(all.iter()) {
+            let pred: f64 = f.iter().zip(coef.iter()).map(|(a, b)| a * b).sum();
+            ss += (pred - s).powi(2);
+        }
+        let sigma = (ss / (729.0 - 28.0)).sqrt().max(1e-6 * center_score.abs().max(1e-3));
+        let scale = Vector6::new(steps.rot, steps.rot, steps.rot, steps.trans, steps.trans, steps.trans);
+        // Physical Hessian: H_phys = S⁻¹ H S⁻¹.
+        let mut hp = h;
+        for i in 0..6 {
+            for j in 0..6 {
+                hp[(i, j)] /= scale[i] * scale[j];
+            }
+        }
+        let neg = -hp;
+        let eig = SymmetricEigen::new(neg);
+        // Largest standard deviation reported: 10° / 1 m (an unobservable direction).
+        let max_std = Vector6::new(0.1745, 0.1745, 0.1745, 1.0, 1.0, 1.0);
+        let mut cov = Matrix6::zeros();
+        for (i, &lam) in eig.eigenvalues.iter().enumerate() {
+            let v = eig.eigenvectors.column(i);
+            let cap: f64 = v.iter().zip(max_std.iter()).map(|(a, m)| (a * m).powi(2)).sum();
+            let var = if lam > 0.0 { (2.0 * sigma / lam).min(cap) } else { cap };
+            cov += v * v.transpose() * var;
+        }
+        cov
+    }
+}
+
+/// The surface around a pose.
+#[derive(Clone, Copy, Debug)]
+pub struct Neighbourhood {
+    pub center_score: f64,
+    /// F_c: share of the 728 neighbours scoring lower than the centre.
+    pub fraction_lower: f64,
+    pub best_neighbour_score: f64,
+    pub best_neighbour: Pose,
+    /// 6×6 covariance of `[rx, ry, rz, tx, ty, tz]` (rad², m²) from the quadratic fit.
+    pub covariance: Matrix6<f64>,
+    pub steps: Steps,
+}
+
+fn quad_features(o: &[i8; 6]) -> [f64; 28] {
+    let x: [f64; 6] = o.map(|v| v as f64);
+    let mut f = [0.0; 28];
+    f[0] = 1.0;
+    f[1..7].copy_from_slice(&x);
+    let mut idx = 7;
+    for i in 0..6 {
+        for j in i..6 {
+            f[idx] = x[i] * x[j];
+            idx += 1;
+        }
+    }
+    f
+}
+
+impl Steps {
+    /// The steps of the next finer level.
+    pub fn halved(&self) -> Self {
+        self.scaled(0.5)
+    }
+}

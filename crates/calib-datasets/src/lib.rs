@@ -1,0 +1,11 @@
+//! Data sources for the calibrator: KITTI raw and object readers, the DRIFT.json drift schedule, and
+//! a seeded synthetic street world with exact ground truth.
+pub mod drift;
+pub mod error;
+pub mod kitti;
+pub mod synthetic;
+
+pub use drift::{Drift, apply_drift};
+pub use error::ReadError;
+pub use kitti::{Calibration, Image, RawDrive};
+pub use synthetic::SyntheticWorld;
