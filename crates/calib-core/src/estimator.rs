@@ -60,7 +60,7 @@ impl Default for EstimatorConfig {
             lidar: LidarConfig::default(),
             ndt: NdtConfig::default(),
             window: 3,
-            local_map_scans: 3,
+            local_map_scans: 1,
             alpha: 0.65,
             coarse_steps: Steps::deg_m(0.4, 0.04),
             coarse_min_steps: Steps::deg_m(0.1, 0.01),
@@ -274,6 +274,22 @@ impl Estimator {
     /// The line points of the newest window frame (for overlays).
     pub fn newest_lines(&self) -> Option<(&PointsSoA, &PointsSoA)> {
         self.order.last().map(|&i| (&self.frames[i].horizontal, &self.frames[i].vertical))
+    }
+
+    /// Window score of an arbitrary extrinsic (diagnostics: score profiles, overlays).
+    pub fn window_score(&self, t: &Pose, stage: Stage) -> f64 {
+        let p = Projection::new(&self.k, t);
+        self.order.iter().map(|&i| self.frames[i].score(&p, stage, self.cfg.alpha) as f64).sum()
+    }
+
+    /// Per-cloud mean scores `(horizontal, vertical)` of the newest frame for an extrinsic.
+    pub fn newest_cloud_scores(&self, t: &Pose, stage: Stage) -> Option<(f32, f32)> {
+        let &i = self.order.last()?;
+        let f = &self.frames[i];
+        let p = Projection::new(&self.k, t);
+        let map = f.map(stage);
+        let mean = |c: &PointsSoA| if c.is_empty() { 0.0 } else { crate::score::sum_cloud(map, c, &p) / c.len() as f32 };
+        Some((mean(&f.horizontal), mean(&f.vertical)))
     }
 
     /// The kept image segments of the last image.

@@ -188,6 +188,19 @@ const NONE: u32 = u32::MAX;
 const MAX_RINGS: usize = 256;
 const MAX_COLS: usize = 4096;
 
+/// The point at the foreground range half-way (in direction) between a foreground return and the
+/// background return across its jump.
+fn edge_point(fg: [f32; 4], bg: [f32; 4]) -> [f32; 3] {
+    let rf = (fg[0] * fg[0] + fg[1] * fg[1] + fg[2] * fg[2]).sqrt();
+    let rb = (bg[0] * bg[0] + bg[1] * bg[1] + bg[2] * bg[2]).sqrt();
+    if rf <= 0.0 || rb <= 0.0 {
+        return [fg[0], fg[1], fg[2]];
+    }
+    let mid = [fg[0] / rf + bg[0] / rb, fg[1] / rf + bg[1] / rb, fg[2] / rf + bg[2] / rb];
+    let n = (mid[0] * mid[0] + mid[1] * mid[1] + mid[2] * mid[2]).sqrt();
+    [mid[0] / n * rf, mid[1] / n * rf, mid[2] / n * rf]
+}
+
 /// The LiDAR feature stage; all buffers sized in [`LidarFeatures::new`].
 pub struct LidarFeatures {
     cfg: LidarConfig,
@@ -200,12 +213,20 @@ pub struct LidarFeatures {
     range: Vec<f32>,
     kind: Vec<u8>,
     label: Vec<u32>,
+    /// Per candidate cell: the background point across its jump (for the edge-position correction).
+    background: Vec<u32>,
     stack: Vec<u32>,
     members: Vec<u32>,
 }
 
-const KIND_H: u8 = 1;
-const KIND_V: u8 = 2;
+/// Candidate kinds by the side their background lies on: the ring above / below (horizontal line
+/// points), the column to the left / right in scan order (vertical line points).
+const H_UP: u8 = 1;
+const H_DOWN: u8 = 2;
+const V_LEFT: u8 = 4;
+const V_RIGHT: u8 = 8;
+const KIND_H: u8 = H_UP | H_DOWN;
+const KIND_V: u8 = V_LEFT | V_RIGHT;
 
 impl LidarFeatures {
     /// `max_points`: the largest scan expected; larger scans are truncated (and counted).
@@ -222,6 +243,7 @@ impl LidarFeatures {
             range: vec![0.0; cells],
             kind: vec![0; cells],
             label: vec![NONE; cells],
+            background: vec![NONE; cells],
             stack: Vec::with_capacity(cells),
             members: Vec::with_capacity(cells),
         }
@@ -408,7 +430,7 @@ impl LidarFeatures {
 
     /// Nearest valid cell along the ring within two columns, on one side.
     #[inline]
-    fn ring_neighbour(&self, row: usize, col: usize, cols: usize, step: isize) -> Option<f32> {
+    fn ring_neighbour(&self, row: usize, col: usize, cols: usize, step: isize) -> Option<usize> {
         for k in 1..=2isize {
             let c = col as isize + step * k;
             if c < 0 || c >= cols as isize {
@@ -416,30 +438,30 @@ impl LidarFeatures {
             }
             let idx = row * cols + c as usize;
             if self.cell[idx] != NONE {
-                return Some(self.range[idx]);
+                return Some(idx);
             }
         }
         None
     }
 
-    /// Nearest valid cell on an adjacent ring within one column.
+    /// The closest (in range) valid cell on an adjacent ring within one column: a jump is only real
+    /// when every nearby cell is far.
     #[inline]
-    fn cross_neighbour(&self, row: usize, col: usize, rings: usize, cols: usize, step: isize) -> Option<f32> {
+    fn cross_neighbour(&self, row: usize, col: usize, rings: usize, cols: usize, step: isize) -> Option<usize> {
         let r = row as isize + step;
         if r < 0 || r >= rings as isize {
             return None;
         }
         let base = r as usize * cols;
-        let mut best: Option<f32> = None;
+        let mut best: Option<usize> = None;
         for dc in [0isize, -1, 1] {
             let c = col as isize + dc;
             if c < 0 || c >= cols as isize {
                 continue;
             }
             let idx = base + c as usize;
-            if self.cell[idx] != NONE {
-                // The closest in range wins: a jump is only real when every nearby cell is far.
-                best = Some(best.map_or(self.range[idx], |b: f32| b.min(self.range[idx])));
+            if self.cell[idx] != NONE && best.is_none_or(|b| self.range[idx] < self.range[b]) {
+                best = Some(idx);
             }
         }
         best
@@ -454,16 +476,27 @@ impl LidarFeatures {
                     continue;
                 }
                 let r = self.range[idx];
+                let far = |n: Option<usize>, rel: f32| n.filter(|&n| self.range[n] - r > r * rel);
+                let sides = [
+                    (far(self.ring_neighbour(row, col, cols, -1), tv), V_LEFT),
+                    (far(self.ring_neighbour(row, col, cols, 1), tv), V_RIGHT),
+                    (far(self.cross_neighbour(row, col, rings, cols, -1), th), H_UP),
+                    (far(self.cross_neighbour(row, col, rings, cols, 1), th), H_DOWN),
+                ];
                 let mut kind = 0u8;
-                let jump_v = |n: Option<f32>| n.is_some_and(|rn| rn - r > r * tv);
-                if jump_v(self.ring_neighbour(row, col, cols, -1)) || jump_v(self.ring_neighbour(row, col, cols, 1)) {
-                    kind |= KIND_V;
+                let mut bg = NONE;
+                let mut sides_found = 0;
+                for (n, bit) in sides {
+                    if let Some(n) = n {
+                        kind |= bit;
+                        bg = self.cell[n];
+                        sides_found += 1;
+                    }
                 }
-                let jump_h = |n: Option<f32>| n.is_some_and(|rn| rn - r > r * th);
-                if jump_h(self.cross_neighbour(row, col, rings, cols, -1))
-                    || jump_h(self.cross_neighbour(row, col, rings, cols, 1))
-                {
-                    kind |= KIND_H;
+                // Background on several sides (a one-cell object, a corner): no single side to shift
+                // towards.
+                if sides_found != 1 {
+                    bg = NONE;
                 }
                 if kind & KIND_H != 0 {
                     stats.candidates_h += 1;
@@ -472,6 +505,7 @@ impl LidarFeatures {
                     stats.candidates_v += 1;
                 }
                 self.kind[idx] = kind;
+                self.background[idx] = bg;
             }
         }
     }
@@ -522,8 +556,14 @@ impl LidarFeatures {
         }
     }
 
-    /// Filter 2: connected components of same-kind candidates (8-neighbourhood, one empty cell of
-    /// slack, 3D gap test); small clusters and clusters spanning fewer than `min_line_px` pixels go.
+    /// Filter 2: clusters of same-side candidates, grown along the line direction only (horizontal
+    /// line points along the ring, vertical ones across rings, one empty cell of slack, 3D gap test).
+    /// Clusters with fewer than `min_cluster_points` or spanning fewer than `min_line_px` pixels go:
+    /// scattered jumps through vegetation or wire mesh never chain into a line.
+    ///
+    /// Each kept point is moved half-way (in angle) towards its background neighbour, at its own range:
+    /// the silhouette lies between the last return on the object and the first one past it, so the raw
+    /// foreground point sits on average half a ring (0.2° on an HDL-64) inside the object.
     fn cluster_and_emit(
         &mut self,
         pts: &[[f32; 4]],
@@ -534,11 +574,13 @@ impl LidarFeatures {
         stats: &mut LidarStats,
     ) {
         let m = &proj.m;
-        for kind in [KIND_H, KIND_V] {
+        // Clusters per side: a point that is both H_UP and V_LEFT joins one cluster of each.
+        for side in [H_UP, H_DOWN, V_LEFT, V_RIGHT] {
             self.label[..rings * cols].fill(NONE);
             let mut next_label = 0u32;
+            let (dr_max, dc_max) = if side & KIND_H != 0 { (1isize, 2isize) } else { (2, 1) };
             for start in 0..rings * cols {
-                if self.kind[start] & kind == 0 || self.label[start] != NONE {
+                if self.kind[start] & side == 0 || self.label[start] != NONE {
                     continue;
                 }
                 self.stack.clear();
@@ -551,8 +593,8 @@ impl LidarFeatures {
                     let p = pts[self.cell[cur as usize] as usize];
                     let r = self.range[cur as usize];
                     let gap = (0.3f32).max(0.05 * r);
-                    for dr in -2isize..=2 {
-                        for dc in -2isize..=2 {
+                    for dr in -dr_max..=dr_max {
+                        for dc in -dc_max..=dc_max {
                             if dr == 0 && dc == 0 {
                                 continue;
                             }
@@ -561,7 +603,7 @@ impl LidarFeatures {
                                 continue;
                             }
                             let n = rr as usize * cols + cc as usize;
-                            if self.kind[n] & kind == 0 || self.label[n] != NONE {
+                            if self.kind[n] & side == 0 || self.label[n] != NONE {
                                 continue;
                             }
                             let q = pts[self.cell[n] as usize];
@@ -577,7 +619,6 @@ impl LidarFeatures {
                 if self.members.len() < self.cfg.min_cluster_points {
                     continue;
                 }
-                // Projected extent of the cluster.
                 let (mut umin, mut umax, mut vmin, mut vmax) = (f32::MAX, f32::MIN, f32::MAX, f32::MIN);
                 for &c in &self.members {
                     let p = pts[self.cell[c as usize] as usize];
@@ -593,10 +634,12 @@ impl LidarFeatures {
                 if extent < self.cfg.min_line_px {
                     continue;
                 }
-                let dst = if kind == KIND_H { &mut out.horizontal } else { &mut out.vertical };
+                let dst = if side & KIND_H != 0 { &mut out.horizontal } else { &mut out.vertical };
                 for &c in &self.members {
                     let p = pts[self.cell[c as usize] as usize];
-                    dst.push([p[0], p[1], p[2]]);
+                    let bg = self.background[c as usize];
+                    let q = if bg == NONE { [p[0], p[1], p[2]] } else { edge_point(p, pts[bg as usize]) };
+                    dst.push(q);
                 }
             }
         }

@@ -3,9 +3,11 @@
 pub mod drift;
 pub mod error;
 pub mod kitti;
+pub mod source;
 pub mod synthetic;
 
 pub use drift::{Drift, apply_drift};
 pub use error::ReadError;
 pub use kitti::{Calibration, Image, RawDrive};
+pub use source::{Frame, FrameSource};
 pub use synthetic::SyntheticWorld;

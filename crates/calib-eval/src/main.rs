@@ -1,1 +1,186 @@
-fn main() {}
+//! `calib-eval`: run the estimator offline on KITTI raw or the synthetic world under a simulated mount
+//! drift, and report accuracy against the known truth plus the per-frame update time.
+
+mod plot;
+mod report;
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use calib_core::geometry::{PoseError, pose_to_row_major};
+use calib_core::{Estimator, EstimatorConfig, ScanView};
+use calib_datasets::{Drift, FrameSource, apply_drift};
+use clap::Parser;
+
+use report::{FrameRecord, Report, Summary};
+
+#[derive(Parser, Debug)]
+#[command(version, about = "Offline evaluation of the line-based LiDAR-camera calibrator under simulated drift")]
+struct Args {
+    /// KITTI raw drive folder (the `*_sync` folder or one above it).
+    #[arg(long, conflicts_with = "synthetic")]
+    kitti_raw: Option<PathBuf>,
+    /// Seed of the synthetic street world.
+    #[arg(long)]
+    synthetic: Option<u64>,
+    /// Drift schedule (DRIFT.json). Without it (and without --paper-drift) nothing drifts.
+    #[arg(long, conflicts_with = "paper_drift")]
+    drift: Option<PathBuf>,
+    /// Generate the paper's protocol with this seed instead of reading a file: 1° about each axis with
+    /// random signs + 5 cm at frame 0, then 0.5° more about each axis every 10 frames. Written to
+    /// OUT_DIR/drift.json.
+    #[arg(long)]
+    paper_drift: Option<u64>,
+    /// Output folder for report.json, plots and overlays.
+    #[arg(long)]
+    out: PathBuf,
+    /// KITTI: frame range `A..B` (indices into the drive, B exclusive); synthetic: a frame count `N`.
+    #[arg(long)]
+    frames: Option<String>,
+    /// Replay the range this many times back to back (KITTI).
+    #[arg(long, default_value_t = 1)]
+    loops: usize,
+    /// Frames from which the summary counts errors (the paper skips the first 10).
+    #[arg(long, default_value_t = 10)]
+    skip: usize,
+    /// Frames with projection overlays (default: first, a middle one, last).
+    #[arg(long, value_delimiter = ',')]
+    overlays: Option<Vec<usize>>,
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    if let Err(e) = run(Args::parse()) {
+        eprintln!("calib-eval: error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(args: Args) -> Result<()> {
+    let (source, range) = match (&args.kitti_raw, args.synthetic) {
+        (Some(dir), None) => {
+            let src = FrameSource::kitti_raw(dir)?;
+            let range = parse_range(args.frames.as_deref(), src.len())?;
+            (src, range)
+        }
+        (None, Some(seed)) => {
+            let n = match args.frames.as_deref() {
+                None => 60,
+                Some(s) => s.parse::<usize>().with_context(|| format!("--frames {s:?}: expected a frame count"))?,
+            };
+            (FrameSource::synthetic(seed, n), 0..n)
+        }
+        _ => bail!("give exactly one of --kitti-raw DRIVE_DIR or --synthetic SEED"),
+    };
+    if args.loops == 0 {
+        bail!("--loops must be at least 1");
+    }
+    let total = range.len() * args.loops;
+    let drift = match (&args.drift, args.paper_drift) {
+        (Some(p), _) => Drift::read(p)?,
+        (None, Some(seed)) => Drift::paper_protocol(seed, total as u64, 1.0, 0.05, 0.5, 10),
+        (None, None) => Drift::none(),
+    };
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    if args.paper_drift.is_some() {
+        let p = args.out.join("drift.json");
+        std::fs::write(&p, drift.to_json()).with_context(|| format!("writing {}", p.display()))?;
+    }
+
+    let k = source.intrinsics();
+    let t_calib = source.t_calib();
+    let cfg = EstimatorConfig::default();
+    let mut est = Estimator::new(cfg, k, t_calib);
+    let overlay_frames = args.overlays.clone().unwrap_or_else(|| vec![0, total / 2, total.saturating_sub(1)]);
+    let mut records = Vec::with_capacity(total);
+    eprintln!(
+        "calib-eval: {} frames ({} x {} loops), {}x{} px, {} drift events",
+        total,
+        range.len(),
+        args.loops,
+        k.width,
+        k.height,
+        drift.events.len()
+    );
+    for f in 0..total {
+        let j = range.start + f % range.len();
+        let mut frame = source.load(j)?;
+        let d = drift.at(f as u64);
+        apply_drift(&mut frame.scan, &t_calib, &d);
+        let truth = d * t_calib;
+        let t0 = Instant::now();
+        let rep = est
+            .update(&frame.image.view(), &ScanView { points: &frame.scan }, frame.stamp_s, f as u64)
+            .map_err(|e| anyhow::anyhow!("frame {f} ({}): {e}", frame.source))?;
+        let update_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let err = PoseError::between(&rep.extrinsic, &truth);
+        let before = PoseError::between(&t_calib, &truth);
+        eprintln!(
+            "frame {f:4} {:>12} {:>11} {:>6} conf {:.2}->{:.2} err rot [{:+.3} {:+.3} {:+.3}]° trans {:.1} cm | {:4} h {:4} v pts, {:3} segs, {} moves, {:.0} ms",
+            frame.source,
+            rep.state.name(),
+            rep.stage.name(),
+            rep.confidence_before,
+            rep.confidence,
+            err.rot_deg[0],
+            err.rot_deg[1],
+            err.rot_deg[2],
+            err.trans_norm_m() * 100.0,
+            rep.points_h,
+            rep.points_v,
+            rep.image.segments_kept,
+            rep.moves,
+            update_ms
+        );
+        if overlay_frames.contains(&f) {
+            let path = args.out.join(format!("overlay_{f:04}.png"));
+            plot::overlay(&path, &frame.image, &est, &k, &t_calib, &rep.extrinsic)
+                .with_context(|| format!("writing {}", path.display()))?;
+        }
+        records.push(FrameRecord {
+            frame: f,
+            source: frame.source,
+            t_cam_lidar: pose_to_row_major(&rep.extrinsic).to_vec(),
+            t_true: pose_to_row_major(&truth).to_vec(),
+            confidence: rep.confidence,
+            state: rep.state.name().to_string(),
+            stage: rep.stage.name().to_string(),
+            updated: rep.updated,
+            update_ms,
+            rot_err_deg: err.rot_deg.to_vec(),
+            rot_err_angle_deg: err.angle_deg,
+            trans_err_m: err.trans_m.to_vec(),
+            uncorrected_rot_err_deg: before.rot_deg.to_vec(),
+            uncorrected_trans_err_m: before.trans_m.to_vec(),
+            covariance_diag: (0..6).map(|i| rep.covariance[(i, i)]).collect(),
+            points_h: rep.points_h,
+            points_v: rep.points_v,
+            segments: rep.image.segments_kept,
+        });
+    }
+    let summary = Summary::compute(&records, args.skip);
+    let events: Vec<u64> = drift.events.iter().map(|e| e.0).collect();
+    let report = Report { frames: records, summary };
+    let path = args.out.join("report.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", path.display()))?;
+    let plot_path = args.out.join("error.png");
+    plot::error_plot(&plot_path, &report.frames, &events).with_context(|| format!("writing {}", plot_path.display()))?;
+    report.summary.print(&mut std::io::stdout())?;
+    eprintln!("calib-eval: wrote {}, {} and overlays", path.display(), plot_path.display());
+    Ok(())
+}
+
+fn parse_range(s: Option<&str>, len: usize) -> Result<std::ops::Range<usize>> {
+    let Some(s) = s else { return Ok(0..len) };
+    let Some((a, b)) = s.split_once("..") else { bail!("--frames {s:?}: expected A..B") };
+    let a: usize = a.parse().with_context(|| format!("--frames {s:?}: bad start"))?;
+    let b: usize = if b.is_empty() { len } else { b.parse().with_context(|| format!("--frames {s:?}: bad end"))? };
+    if a >= b || b > len {
+        bail!("--frames {s:?}: the drive has frames 0..{len}");
+    }
+    Ok(a..b)
+}

@@ -1,0 +1,85 @@
+//! One interface over the frame sources the tools replay: a KITTI raw drive or the synthetic world.
+
+use std::path::Path;
+
+use calib_core::geometry::{Intrinsics, Pose};
+
+use crate::error::ReadError;
+use crate::kitti::{Image, RawDrive, read_png, read_velodyne_bin};
+use crate::synthetic::SyntheticWorld;
+
+/// A loaded frame.
+#[derive(Clone, Debug)]
+pub struct Frame {
+    /// File stem (KITTI) or `synthetic-<index>`.
+    pub source: String,
+    pub image: Image,
+    pub scan: Vec<[f32; 4]>,
+    pub stamp_s: f64,
+}
+
+/// Where frames come from.
+#[derive(Clone, Debug)]
+pub enum FrameSource {
+    Kitti(RawDrive),
+    Synthetic { world: Box<SyntheticWorld>, frames: usize },
+}
+
+impl FrameSource {
+    pub fn kitti_raw(dir: &Path) -> Result<Self, ReadError> {
+        Ok(FrameSource::Kitti(RawDrive::open(dir)?))
+    }
+
+    pub fn synthetic(seed: u64, frames: usize) -> Self {
+        FrameSource::Synthetic { world: Box::new(SyntheticWorld::new(seed)), frames }
+    }
+
+    pub fn len(&self) -> usize {
+        match self {
+            FrameSource::Kitti(d) => d.frames.len(),
+            FrameSource::Synthetic { frames, .. } => *frames,
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    pub fn intrinsics(&self) -> Intrinsics {
+        match self {
+            FrameSource::Kitti(d) => d.calibration.intrinsics,
+            FrameSource::Synthetic { world, .. } => world.intrinsics,
+        }
+    }
+
+    /// The calibration the estimator starts from (and the truth before any drift).
+    pub fn t_calib(&self) -> Pose {
+        match self {
+            FrameSource::Kitti(d) => d.calibration.t_cam_lidar,
+            FrameSource::Synthetic { world, .. } => world.t_cam_lidar,
+        }
+    }
+
+    /// Load frame `j`; images must have the size of the first one.
+    pub fn load(&self, j: usize) -> Result<Frame, ReadError> {
+        match self {
+            FrameSource::Kitti(d) => {
+                let f = &d.frames[j];
+                let image = read_png(&f.image)?;
+                let k = d.calibration.intrinsics;
+                if image.width != k.width || image.height != k.height {
+                    return Err(ReadError::format(
+                        &f.image,
+                        format!("image is {}x{}, the drive's camera is {}x{}", image.width, image.height, k.width, k.height),
+                    ));
+                }
+                let scan = read_velodyne_bin(&f.scan)?;
+                Ok(Frame { source: f.stem.clone(), image, scan, stamp_s: f.stamp_s })
+            }
+            FrameSource::Synthetic { world, .. } => {
+                let f = world.frame(j);
+                Ok(Frame { source: format!("synthetic-{j:04}"), image: f.image, scan: f.scan, stamp_s: f.stamp_s })
+            }
+        }
+    }
+}

@@ -1,0 +1,137 @@
+//! report.json: per-frame records and the summary over frames `>= skip`.
+
+use serde::Serialize;
+
+#[derive(Clone, Debug, Serialize)]
+pub struct FrameRecord {
+    pub frame: usize,
+    pub source: String,
+    /// The estimate published after this frame, row-major 4×4.
+    #[serde(rename = "T_cam_lidar")]
+    pub t_cam_lidar: Vec<f64>,
+    /// The true extrinsic at this frame (`D · T_calib`), row-major 4×4.
+    #[serde(rename = "T_true")]
+    pub t_true: Vec<f64>,
+    pub confidence: f64,
+    pub state: String,
+    pub stage: String,
+    pub updated: bool,
+    pub update_ms: f64,
+    /// Rotation error about the camera x, y, z axes (degrees): rotation vector of `T_est · T_true⁻¹`.
+    pub rot_err_deg: Vec<f64>,
+    /// Geodesic angle of `T_est · T_true⁻¹` (degrees).
+    pub rot_err_angle_deg: f64,
+    /// Translation part of `T_est · T_true⁻¹` (metres).
+    pub trans_err_m: Vec<f64>,
+    /// The same errors for the starting calibration (what doing nothing would give).
+    pub uncorrected_rot_err_deg: Vec<f64>,
+    pub uncorrected_trans_err_m: Vec<f64>,
+    /// Diagonal of the 6×6 covariance `[rx, ry, rz, tx, ty, tz]` (rad², m²).
+    pub covariance_diag: Vec<f64>,
+    pub points_h: usize,
+    pub points_v: usize,
+    pub segments: usize,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Summary {
+    pub frames: usize,
+    pub skip: usize,
+    pub frames_counted: usize,
+    /// Paper metric: mean over frames and axes of |per-axis rotation error| (degrees).
+    pub rot_mean_deg: f64,
+    /// Max over frames and axes of |per-axis rotation error| (degrees).
+    pub rot_max_deg: f64,
+    /// Geodesic rotation error: mean and max over frames (degrees).
+    pub rot_angle_mean_deg: f64,
+    pub rot_angle_max_deg: f64,
+    /// Translation error norm: mean and max over frames (cm).
+    pub trans_mean_cm: f64,
+    pub trans_max_cm: f64,
+    /// The same for the uncorrected calibration (doing nothing).
+    pub uncorrected_rot_mean_deg: f64,
+    pub uncorrected_rot_angle_mean_deg: f64,
+    pub uncorrected_trans_mean_cm: f64,
+    /// Per-frame update time over all frames (ms).
+    pub update_ms_p50: f64,
+    pub update_ms_p90: f64,
+    pub update_ms_p99: f64,
+    pub update_ms_max: f64,
+    pub updates_published: usize,
+    pub states: std::collections::BTreeMap<String, usize>,
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    // Nearest rank: the smallest value with at least q of the samples at or below it.
+    let rank = ((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len());
+    sorted[rank - 1]
+}
+
+impl Summary {
+    pub fn compute(records: &[FrameRecord], skip: usize) -> Self {
+        let counted: Vec<&FrameRecord> = records.iter().filter(|r| r.frame >= skip).collect();
+        let n = counted.len().max(1) as f64;
+        let axis_mean = |v: &[f64]| v.iter().map(|x| x.abs()).sum::<f64>() / 3.0;
+        let axis_max = |v: &[f64]| v.iter().fold(0.0f64, |a, x| a.max(x.abs()));
+        let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        let angle = |v: &[f64]| norm(v);
+        let mut times: Vec<f64> = records.iter().map(|r| r.update_ms).collect();
+        times.sort_by(f64::total_cmp);
+        let mut states = std::collections::BTreeMap::new();
+        for r in records {
+            *states.entry(r.state.clone()).or_insert(0) += 1;
+        }
+        Summary {
+            frames: records.len(),
+            skip,
+            frames_counted: counted.len(),
+            rot_mean_deg: counted.iter().map(|r| axis_mean(&r.rot_err_deg)).sum::<f64>() / n,
+            rot_max_deg: counted.iter().map(|r| axis_max(&r.rot_err_deg)).fold(0.0, f64::max),
+            rot_angle_mean_deg: counted.iter().map(|r| r.rot_err_angle_deg).sum::<f64>() / n,
+            rot_angle_max_deg: counted.iter().map(|r| r.rot_err_angle_deg).fold(0.0, f64::max),
+            trans_mean_cm: counted.iter().map(|r| norm(&r.trans_err_m)).sum::<f64>() / n * 100.0,
+            trans_max_cm: counted.iter().map(|r| norm(&r.trans_err_m)).fold(0.0, f64::max) * 100.0,
+            uncorrected_rot_mean_deg: counted.iter().map(|r| axis_mean(&r.uncorrected_rot_err_deg)).sum::<f64>() / n,
+            uncorrected_rot_angle_mean_deg: counted.iter().map(|r| angle(&r.uncorrected_rot_err_deg)).sum::<f64>() / n,
+            uncorrected_trans_mean_cm: counted.iter().map(|r| norm(&r.uncorrected_trans_err_m)).sum::<f64>() / n * 100.0,
+            update_ms_p50: percentile(&times, 0.5),
+            update_ms_p90: percentile(&times, 0.9),
+            update_ms_p99: percentile(&times, 0.99),
+            update_ms_max: times.last().copied().unwrap_or(f64::NAN),
+            updates_published: records.iter().filter(|r| r.updated).count(),
+            states,
+        }
+    }
+
+    pub fn print(&self, w: &mut impl std::io::Write) -> std::io::Result<()> {
+        writeln!(w, "summary over frames >= {} ({} of {} frames)", self.skip, self.frames_counted, self.frames)?;
+        writeln!(w, "  {:<34} {:>10} {:>12}", "", "estimate", "uncorrected")?;
+        writeln!(w, "  {:<34} {:>10.3} {:>12.3}", "rotation mean, per axis (deg)", self.rot_mean_deg, self.uncorrected_rot_mean_deg)?;
+        writeln!(w, "  {:<34} {:>10.3} {:>12}", "rotation max, per axis (deg)", self.rot_max_deg, "")?;
+        writeln!(
+            w,
+            "  {:<34} {:>10.3} {:>12.3}",
+            "rotation mean, geodesic (deg)", self.rot_angle_mean_deg, self.uncorrected_rot_angle_mean_deg
+        )?;
+        writeln!(w, "  {:<34} {:>10.3} {:>12}", "rotation max, geodesic (deg)", self.rot_angle_max_deg, "")?;
+        writeln!(w, "  {:<34} {:>10.2} {:>12.2}", "translation mean (cm)", self.trans_mean_cm, self.uncorrected_trans_mean_cm)?;
+        writeln!(w, "  {:<34} {:>10.2} {:>12}", "translation max (cm)", self.trans_max_cm, "")?;
+        writeln!(
+            w,
+            "  update time (ms): p50 {:.1}  p90 {:.1}  p99 {:.1}  max {:.1}",
+            self.update_ms_p50, self.update_ms_p90, self.update_ms_p99, self.update_ms_max
+        )?;
+        writeln!(w, "  updates published: {}   states: {:?}", self.updates_published, self.states)?;
+        Ok(())
+    }
+}
+
+/// The whole report.json.
+#[derive(Clone, Debug, Serialize)]
+pub struct Report {
+    pub frames: Vec<FrameRecord>,
+    pub summary: Summary,
+}
