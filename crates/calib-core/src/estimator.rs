@@ -4,7 +4,9 @@ use nalgebra::Matrix6;
 
 use crate::geometry::{Intrinsics, Pose, Projection};
 use crate::image_features::{ImageConfig, ImageError, ImageFeatures, ImageStats, ImageView};
-use crate::lidar_features::{LidarConfig, LidarFeatures, LidarStats, LineCloud, PointsSoA, ScanError, ScanView};
+use crate::lidar_features::{
+    LidarConfig, LidarFeatures, LidarStats, LineCloud, PointsSoA, ScanError, ScanView,
+};
 use crate::ndt::{Ndt, NdtConfig, NdtError};
 use crate::score::{Stage, WindowFrame};
 use crate::search::{Bounds, Neighbourhood, Searcher, Steps};
@@ -39,6 +41,8 @@ pub struct EstimatorConfig {
     pub calibrated_fc: f64,
     /// A new extrinsic needs at least this F_c to be accepted.
     pub accept_fc: f64,
+    /// …and, in every window frame, a score gain of at least this many standard errors.
+    pub gate_z: f64,
     /// Points kept per window frame (evenly thinned beyond).
     pub max_points_per_frame: usize,
     /// Fewer line points than this in view, or fewer image segments: the frame is featureless.
@@ -51,6 +55,9 @@ pub struct EstimatorConfig {
     /// The search never leaves this neighbourhood of the initial extrinsic.
     pub max_offset_deg: f64,
     pub max_offset_m: f64,
+    /// One update moves each rotation axis by at most this much (degrees): far from the current
+    /// extrinsic, aliased line patterns (fence rails, window rows) outscore the truth.
+    pub max_update_deg: f64,
 }
 
 impl Default for EstimatorConfig {
@@ -60,19 +67,20 @@ impl Default for EstimatorConfig {
             lidar: LidarConfig::default(),
             ndt: NdtConfig::default(),
             window: 3,
-            local_map_scans: 1,
+            local_map_scans: 3,
             alpha: 0.65,
-            coarse_steps: Steps::deg_m(0.4, 0.04),
-            coarse_min_steps: Steps::deg_m(0.1, 0.01),
-            fine_steps: Steps::deg_m(0.1, 0.01),
-            fine_min_steps: Steps::deg_m(0.025, 0.0025),
+            coarse_steps: Steps::deg_m(0.4, 0.0),
+            coarse_min_steps: Steps::deg_m(0.1, 0.0),
+            fine_steps: Steps::deg_m(0.1, 0.02),
+            fine_min_steps: Steps::deg_m(0.025, 0.005),
             max_moves: 120,
-            grey_radius_px: 4.0,
-            grey_enter_fine: 0.45,
+            grey_radius_px: 3.0,
+            grey_enter_fine: 0.4,
             grey_stay_fine: 0.3,
-            detection_steps: Steps::deg_m(0.2, 0.02),
+            detection_steps: Steps::deg_m(0.2, 0.0),
             calibrated_fc: 0.9,
             accept_fc: 0.8,
+            gate_z: 6.0,
             max_points_per_frame: 6000,
             min_points: 40,
             min_segments: 10,
@@ -80,6 +88,7 @@ impl Default for EstimatorConfig {
             max_gap_s: 0.5,
             max_offset_deg: 5.0,
             max_offset_m: 0.25,
+            max_update_deg: 1.25,
         }
     }
 }
@@ -113,7 +122,13 @@ impl CalibrationState {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum LocalMapStatus {
     /// Registered onto the previous scan; `scans` merged.
-    Registered { scans: usize, match_ratio: f64, iterations: usize },
+    Registered {
+        scans: usize,
+        match_ratio: f64,
+        iterations: usize,
+        step_m: f64,
+        step_deg: f64,
+    },
     /// Started afresh (first frame, time jump, failed registration).
     Reset(ResetReason),
 }
@@ -152,6 +167,14 @@ pub struct FrameReport {
     pub moves: usize,
     pub evaluations: usize,
     pub grey_share: f32,
+}
+
+/// The output of the feature stages, input of [`Estimator::search`].
+#[derive(Clone, Copy, Debug)]
+pub struct Prepared {
+    pub image: ImageStats,
+    pub lidar: LidarStats,
+    pub local_map: LocalMapStatus,
 }
 
 /// Why a frame was refused (the estimator's state is unchanged).
@@ -205,18 +228,28 @@ pub struct Estimator {
     order: Vec<usize>,
     spare: usize,
     searcher: Searcher,
-    grey_level: f32,
+    /// First image row the next image is processed from: the highest projected line point of the
+    /// newest frame, less `ROW_MARGIN_PX` (0 until a frame has been seen).
+    row_start: usize,
 }
+
+/// Rows kept above the highest line point seen: covers a few degrees of pitch change between frames.
+const ROW_MARGIN_PX: f32 = 60.0;
 
 impl Estimator {
     pub fn new(cfg: EstimatorConfig, k: Intrinsics, initial: Pose) -> Self {
         let (w, h) = (k.width as usize, k.height as usize);
         let per_scan = cfg.max_points_per_frame * 2;
         let scans = (0..cfg.local_map_scans.max(1))
-            .map(|_| StoredScan { lines: LineCloud::with_capacity(per_scan), odom: Pose::identity(), valid: false })
+            .map(|_| StoredScan {
+                lines: LineCloud::with_capacity(per_scan),
+                odom: Pose::identity(),
+                valid: false,
+            })
             .collect();
-        let frames = (0..cfg.window.max(1) + 1).map(|_| WindowFrame::new(w, h, cfg.max_points_per_frame)).collect();
-        let grey_level = (-cfg.grey_radius_px / cfg.image.coarse_tau_px).exp();
+        let frames = (0..cfg.window.max(1) + 1)
+            .map(|_| WindowFrame::new(w, h, cfg.max_points_per_frame))
+            .collect();
         Estimator {
             image: ImageFeatures::new(k.width, k.height, cfg.image.clone()),
             lidar: LidarFeatures::new(cfg.lidar.clone(), cfg.max_scan_points),
@@ -231,7 +264,7 @@ impl Estimator {
             order: Vec::with_capacity(cfg.window.max(1)),
             spare: 0,
             searcher: Searcher::new(),
-            grey_level,
+            row_start: 0,
             k,
             initial,
             accepted: initial,
@@ -273,13 +306,18 @@ impl Estimator {
 
     /// The line points of the newest window frame (for overlays).
     pub fn newest_lines(&self) -> Option<(&PointsSoA, &PointsSoA)> {
-        self.order.last().map(|&i| (&self.frames[i].horizontal, &self.frames[i].vertical))
+        self.order
+            .last()
+            .map(|&i| (&self.frames[i].horizontal, &self.frames[i].vertical))
     }
 
     /// Window score of an arbitrary extrinsic (diagnostics: score profiles, overlays).
     pub fn window_score(&self, t: &Pose, stage: Stage) -> f64 {
         let p = Projection::new(&self.k, t);
-        self.order.iter().map(|&i| self.frames[i].score(&p, stage, self.cfg.alpha) as f64).sum()
+        self.order
+            .iter()
+            .map(|&i| self.frames[i].score(&p, stage, self.cfg.alpha) as f64)
+            .sum()
     }
 
     /// Per-cloud mean scores `(horizontal, vertical)` of the newest frame for an extrinsic.
@@ -288,8 +326,19 @@ impl Estimator {
         let f = &self.frames[i];
         let p = Projection::new(&self.k, t);
         let map = f.map(stage);
-        let mean = |c: &PointsSoA| if c.is_empty() { 0.0 } else { crate::score::sum_cloud(map, c, &p) / c.len() as f32 };
+        let mean = |c: &PointsSoA| {
+            if c.is_empty() {
+                0.0
+            } else {
+                crate::score::sum_cloud(map, c, &p) / c.len() as f32
+            }
+        };
         Some((mean(&f.horizontal), mean(&f.vertical)))
+    }
+
+    /// Squared distance (px²) of every pixel of the last image to its nearest kept line.
+    pub fn last_line_distance2(&self) -> &[f32] {
+        self.image.dist2()
     }
 
     /// The kept image segments of the last image.
@@ -298,6 +347,8 @@ impl Estimator {
     }
 
     /// One frame: an image and the LiDAR scan taken with it, `stamp_s` the scan time in seconds.
+    /// Both feature stages run side by side ([`Estimator::prepare`]), then the search
+    /// ([`Estimator::search`]). On error the estimator's state is unchanged.
     pub fn update(
         &mut self,
         image: &ImageView<'_>,
@@ -305,10 +356,29 @@ impl Estimator {
         stamp_s: f64,
         seq: u64,
     ) -> Result<FrameReport, UpdateError> {
+        let prepared = self.prepare(image, scan, stamp_s)?;
+        Ok(self.search(seq, prepared))
+    }
+
+    /// Both feature stages, image and LiDAR (with the local map), in parallel.
+    pub fn prepare(
+        &mut self,
+        image: &ImageView<'_>,
+        scan: &ScanView<'_>,
+        stamp_s: f64,
+    ) -> Result<Prepared, UpdateError> {
         LidarFeatures::validate(scan).map_err(UpdateError::Scan)?;
+        self.image.check(image).map_err(UpdateError::Image)?;
         let spare = self.spare;
-        let (img_res, lidar_res) = {
-            let Estimator { image: imf, frames, lidar, ndt, scans, .. } = self;
+        let (img_res, (lidar, local_map)) = {
+            let Estimator {
+                image: imf,
+                frames,
+                lidar,
+                ndt,
+                scans,
+                ..
+            } = self;
             let WindowFrame { coarse, fine, .. } = &mut frames[spare];
             let k = self.k;
             let accepted = self.accepted;
@@ -323,23 +393,63 @@ impl Estimator {
                 merged: &mut self.merged,
                 max_gap_s: self.cfg.max_gap_s,
             };
-            rayon::join(|| imf.process(image, coarse, fine), || local.ingest(scan, stamp_s, &k, &accepted))
+            let row_start = self.row_start;
+            rayon::join(
+                || imf.process(image, row_start, coarse, fine),
+                || local.ingest(scan, stamp_s, &k, &accepted),
+            )
         };
-        let image_stats = img_res.map_err(UpdateError::Image)?;
-        let (lidar_stats, local_map) = lidar_res;
-        self.search_stage(seq, image_stats, lidar_stats, local_map)
+        let image = img_res.map_err(UpdateError::Image)?;
+        Ok(Prepared {
+            image,
+            lidar,
+            local_map,
+        })
     }
 
-    /// Select the frame's points, push it into the window, detect, search, gate.
-    fn search_stage(
+    /// The image stage alone (for per-stage timing); pair it with [`Estimator::prepare_lidar`].
+    pub fn prepare_image(&mut self, image: &ImageView<'_>) -> Result<ImageStats, UpdateError> {
+        let spare = self.spare;
+        let WindowFrame { coarse, fine, .. } = &mut self.frames[spare];
+        self.image
+            .process(image, self.row_start, coarse, fine)
+            .map_err(UpdateError::Image)
+    }
+
+    /// The LiDAR stage alone: features, NDT registration, local map.
+    pub fn prepare_lidar(
         &mut self,
-        seq: u64,
-        image: ImageStats,
-        lidar: LidarStats,
-        local_map: LocalMapStatus,
-    ) -> Result<FrameReport, UpdateError> {
+        scan: &ScanView<'_>,
+        stamp_s: f64,
+    ) -> Result<(LidarStats, LocalMapStatus), UpdateError> {
+        LidarFeatures::validate(scan).map_err(UpdateError::Scan)?;
+        let k = self.k;
+        let accepted = self.accepted;
+        let mut local = LocalMapper {
+            lidar: &mut self.lidar,
+            ndt: &mut self.ndt,
+            scans: &mut self.scans,
+            newest: &mut self.newest_scan,
+            odom: &mut self.odom,
+            motion: &mut self.motion,
+            last_stamp: &mut self.last_stamp,
+            merged: &mut self.merged,
+            max_gap_s: self.cfg.max_gap_s,
+        };
+        Ok(local.ingest(scan, stamp_s, &k, &accepted))
+    }
+
+    /// The search stage on a prepared frame: select its points, push it into the window, detect,
+    /// climb, gate, and report.
+    pub fn search(&mut self, seq: u64, prepared: Prepared) -> FrameReport {
+        let Prepared {
+            image,
+            lidar,
+            local_map,
+        } = prepared;
         let spare = self.spare;
         self.select_points(spare);
+        self.row_start = self.highest_row(spare);
         let frame = &mut self.frames[spare];
         frame.seq = seq;
         let (nh, nv) = (frame.horizontal.len(), frame.vertical.len());
@@ -363,13 +473,15 @@ impl Estimator {
             grey_share: 0.0,
         };
         if nh + nv < self.cfg.min_points || image.segments_kept < self.cfg.min_segments {
-            return Ok(report);
+            return report;
         }
         // Push: the spare becomes the newest frame; the evicted oldest becomes the spare.
         if self.order.len() == self.cfg.window.max(1) {
             self.spare = self.order.remove(0);
         } else {
-            self.spare = (0..self.frames.len()).find(|i| *i != spare && !self.order.contains(i)).unwrap_or(spare);
+            self.spare = (0..self.frames.len())
+                .find(|i| *i != spare && !self.order.contains(i))
+                .unwrap_or(spare);
         }
         self.order.push(spare);
         report.window_len = self.order.len();
@@ -383,9 +495,52 @@ impl Estimator {
         let k = self.k;
         let alpha = self.cfg.alpha;
 
-        // Coarse ↔ fine on the grey-area share of the newest frame.
-        let p = Projection::new(&k, &self.accepted);
-        let grey = window[n - 1].grey_share(&p, Stage::Coarse, self.grey_level);
+        let before = self.searcher.neighbourhood(
+            window,
+            &k,
+            &self.accepted,
+            self.stage,
+            alpha,
+            self.cfg.detection_steps,
+        );
+        report.confidence_before = before.fraction_lower;
+        let miscalibrated = before.fraction_lower < self.cfg.calibrated_fc;
+        if miscalibrated {
+            self.correcting = true;
+        }
+
+        let bounds = Bounds {
+            reference: self.initial,
+            max_rot: self.cfg.max_offset_deg.to_radians(),
+            max_trans: self.cfg.max_offset_m,
+            start: self.accepted,
+            max_update_rot: self.cfg.max_update_deg.to_radians(),
+        };
+        // Coarse climb on the wide map (its steps' translation part is zero: rotation only, where the
+        // wide map has no translation resolution anyway), then, once enough points sit near lines,
+        // the fine 6-DoF climb on the thin map from there. Running the coarse climb every frame keeps
+        // a sudden mount shift of a degree within reach of the fine stage.
+        let coarse = self.searcher.climb(
+            window,
+            &k,
+            &self.accepted,
+            Stage::Coarse,
+            alpha,
+            self.cfg.coarse_steps,
+            self.cfg.coarse_min_steps,
+            self.cfg.max_moves,
+            &bounds,
+        );
+        // Coarse ↔ fine on the grey-area share of the newest frame at the coarse result: the share of
+        // its points within `grey_radius_px` of an image line (from the newest image's distance
+        // transform), with hysteresis.
+        let grey = grey_share(
+            window[n - 1],
+            &Projection::new(&k, &coarse.pose),
+            self.image.dist2(),
+            &k,
+            self.cfg.grey_radius_px,
+        );
         report.grey_share = grey;
         self.stage = match self.stage {
             Stage::Coarse if grey >= self.cfg.grey_enter_fine => Stage::Fine,
@@ -394,24 +549,26 @@ impl Estimator {
         };
         let stage = self.stage;
         report.stage = stage;
-
-        let before = self.searcher.neighbourhood(window, &k, &self.accepted, stage, alpha, self.cfg.detection_steps);
-        report.confidence_before = before.fraction_lower;
-        let miscalibrated = before.fraction_lower < self.cfg.calibrated_fc;
-        if miscalibrated {
-            self.correcting = true;
+        let mut outcome = coarse;
+        if stage == Stage::Fine {
+            let fine = self.searcher.climb(
+                window,
+                &k,
+                &coarse.pose,
+                Stage::Fine,
+                alpha,
+                self.cfg.fine_steps,
+                self.cfg.fine_min_steps,
+                self.cfg.max_moves.saturating_sub(coarse.moves),
+                &bounds,
+            );
+            outcome = crate::search::SearchOutcome {
+                moves: coarse.moves + fine.moves,
+                evaluations: coarse.evaluations + fine.evaluations,
+                start_score: coarse.start_score,
+                ..fine
+            };
         }
-
-        let (start, min) = match stage {
-            Stage::Coarse => (self.cfg.coarse_steps, self.cfg.coarse_min_steps),
-            Stage::Fine => (self.cfg.fine_steps, self.cfg.fine_min_steps),
-        };
-        let bounds = Bounds {
-            reference: self.initial,
-            max_rot: self.cfg.max_offset_deg.to_radians(),
-            max_trans: self.cfg.max_offset_m,
-        };
-        let outcome = self.searcher.climb(window, &k, &self.accepted, stage, alpha, start, min, self.cfg.max_moves, &bounds);
         report.moves = outcome.moves;
         report.evaluations = outcome.evaluations + 2 * crate::search::NEIGHBOURS;
 
@@ -419,8 +576,23 @@ impl Estimator {
         if outcome.moves > 0 {
             let old = Projection::new(&k, &self.accepted);
             let new = Projection::new(&k, &outcome.pose);
-            let beats_every_frame = window.iter().all(|f| f.score(&new, stage, alpha) > f.score(&old, stage, alpha));
-            let after = self.searcher.neighbourhood(window, &k, &outcome.pose, stage, alpha, self.cfg.detection_steps);
+            // Better in every frame of the window, each by more than `gate_z` standard errors of its own
+            // per-point differences: clutter that one frame happens to prefer does not pass.
+            let z = self.cfg.gate_z;
+            let full = window.len() >= self.cfg.window.max(1);
+            let beats_every_frame = full
+                && window.iter().all(|f| {
+                    let (gain, se) = f.paired_gain(&new, &old, stage, alpha);
+                    gain > z * se && gain > 0.0
+                });
+            let after = self.searcher.neighbourhood(
+                window,
+                &k,
+                &outcome.pose,
+                stage,
+                alpha,
+                self.cfg.detection_steps,
+            );
             if beats_every_frame && after.fraction_lower >= self.cfg.accept_fc {
                 self.accepted = outcome.pose;
                 report.updated = true;
@@ -441,7 +613,29 @@ impl Estimator {
         report.extrinsic = self.accepted;
         report.confidence = self.confidence;
         report.covariance = self.covariance;
-        Ok(report)
+        report
+    }
+
+    /// The smallest image row (less the margin) any line point of frame `slot` projects to.
+    fn highest_row(&self, slot: usize) -> usize {
+        let p = Projection::new(&self.k, &self.accepted);
+        let m = &p.m;
+        let f = &self.frames[slot];
+        let mut vmin = f32::MAX;
+        for c in [&f.horizontal, &f.vertical] {
+            for i in 0..c.len() {
+                let (x, y, z) = (c.x[i], c.y[i], c.z[i]);
+                let w = m[8] * x + m[9] * y + m[10] * z + m[11];
+                if w > 0.5 {
+                    vmin = vmin.min((m[4] * x + m[5] * y + m[6] * z + m[7]) / w);
+                }
+            }
+        }
+        if vmin == f32::MAX {
+            0
+        } else {
+            (vmin - ROW_MARGIN_PX).max(0.0) as usize
+        }
     }
 
     /// Copy the merged local map's points that project into the image under the published extrinsic
@@ -454,7 +648,10 @@ impl Estimator {
         frame.horizontal.clear();
         frame.vertical.clear();
         let total = self.merged.len().max(1);
-        for (src, dst) in [(&self.merged.horizontal, &mut frame.horizontal), (&self.merged.vertical, &mut frame.vertical)] {
+        for (src, dst) in [
+            (&self.merged.horizontal, &mut frame.horizontal),
+            (&self.merged.vertical, &mut frame.vertical),
+        ] {
             // Share the cap in proportion to the clouds' sizes.
             let budget = (cap * src.len()).div_ceil(total).max(1);
             let stride = src.len().div_ceil(budget).max(1);
@@ -475,6 +672,42 @@ impl Estimator {
     }
 }
 
+/// Share of a frame's points within `radius` pixels of an image line (points outside the image count
+/// as far).
+fn grey_share(
+    frame: &WindowFrame,
+    p: &Projection,
+    dist2: &[f32],
+    k: &Intrinsics,
+    radius: f32,
+) -> f32 {
+    let (w, h) = (k.width as usize, k.height as usize);
+    let r2 = radius * radius;
+    let n = frame.horizontal.len() + frame.vertical.len();
+    let mut near = 0usize;
+    let m = &p.m;
+    for c in [&frame.horizontal, &frame.vertical] {
+        for i in 0..c.len() {
+            let (x, y, z) = (c.x[i], c.y[i], c.z[i]);
+            let wz = m[8] * x + m[9] * y + m[10] * z + m[11];
+            if wz < 0.1 {
+                continue;
+            }
+            let u = ((m[0] * x + m[1] * y + m[2] * z + m[3]) / wz).round();
+            let v = ((m[4] * x + m[5] * y + m[6] * z + m[7]) / wz).round();
+            if u >= 0.0
+                && v >= 0.0
+                && (u as usize) < w
+                && (v as usize) < h
+                && dist2[v as usize * w + u as usize] <= r2
+            {
+                near += 1;
+            }
+        }
+    }
+    if n == 0 { 0.0 } else { near as f32 / n as f32 }
+}
+
 /// The LiDAR half of a frame, split out so it can run beside the image half.
 struct LocalMapper<'a> {
     lidar: &'a mut LidarFeatures,
@@ -489,7 +722,13 @@ struct LocalMapper<'a> {
 }
 
 impl LocalMapper<'_> {
-    fn ingest(&mut self, scan: &ScanView<'_>, stamp_s: f64, k: &Intrinsics, t: &Pose) -> (LidarStats, LocalMapStatus) {
+    fn ingest(
+        &mut self,
+        scan: &ScanView<'_>,
+        stamp_s: f64,
+        k: &Intrinsics,
+        t: &Pose,
+    ) -> (LidarStats, LocalMapStatus) {
         let status = self.register(scan, stamp_s);
         if let LocalMapStatus::Reset(_) = status {
             for s in self.scans.iter_mut() {
@@ -505,6 +744,17 @@ impl LocalMapper<'_> {
         let stats = {
             let s = &mut self.scans[slot];
             let stats = self.lidar.extract(scan, k, t, &mut s.lines);
+            let cfg = self.lidar.config();
+            if cfg.deskew && matches!(status, LocalMapStatus::Registered { .. }) {
+                let period = 1.0 / cfg.rate_hz;
+                self.lidar.deskew(
+                    &mut s.lines,
+                    self.motion,
+                    period,
+                    cfg.rate_hz,
+                    cfg.trigger_azimuth,
+                );
+            }
             s.odom = *self.odom;
             s.valid = true;
             stats
@@ -514,21 +764,37 @@ impl LocalMapper<'_> {
         let mut merged_scans = 0;
         for s in self.scans.iter().filter(|s| s.valid) {
             let rel = inv * s.odom;
-            self.merged.horizontal.extend_transformed(&s.lines.horizontal, &rel);
-            self.merged.vertical.extend_transformed(&s.lines.vertical, &rel);
+            self.merged
+                .horizontal
+                .extend_transformed(&s.lines.horizontal, &rel);
+            self.merged
+                .vertical
+                .extend_transformed(&s.lines.vertical, &rel);
             merged_scans += 1;
         }
         let status = match status {
-            LocalMapStatus::Registered { match_ratio, iterations, .. } => {
-                LocalMapStatus::Registered { scans: merged_scans, match_ratio, iterations }
-            }
+            LocalMapStatus::Registered {
+                match_ratio,
+                iterations,
+                step_m,
+                step_deg,
+                ..
+            } => LocalMapStatus::Registered {
+                scans: merged_scans,
+                match_ratio,
+                iterations,
+                step_m,
+                step_deg,
+            },
             r => r,
         };
         (stats, status)
     }
 
     fn register(&mut self, scan: &ScanView<'_>, stamp_s: f64) -> LocalMapStatus {
-        let Some(last) = *self.last_stamp else { return LocalMapStatus::Reset(ResetReason::FirstScan) };
+        let Some(last) = *self.last_stamp else {
+            return LocalMapStatus::Reset(ResetReason::FirstScan);
+        };
         if !self.ndt.has_target() {
             return LocalMapStatus::Reset(ResetReason::FirstScan);
         }
@@ -548,7 +814,13 @@ impl LocalMapper<'_> {
                 }
                 *self.motion = r.transform;
                 *self.odom *= r.transform;
-                LocalMapStatus::Registered { scans: 0, match_ratio: r.match_ratio, iterations: r.iterations }
+                LocalMapStatus::Registered {
+                    scans: 0,
+                    match_ratio: r.match_ratio,
+                    iterations: r.iterations,
+                    step_m: step,
+                    step_deg: r.transform.rotation.angle().to_degrees(),
+                }
             }
             Err(NdtError::NoTarget) => LocalMapStatus::Reset(ResetReason::FirstScan),
             Err(_) => LocalMapStatus::Reset(ResetReason::Registration),

@@ -63,14 +63,19 @@ pub fn pose_from_matrix(mat: &Matrix4<f64>) -> Option<Pose> {
     }
     let r = mat.fixed_view::<3, 3>(0, 0).into_owned();
     let should_be_identity = r.transpose() * r;
-    let off = (should_be_identity - nalgebra::Matrix3::identity()).abs().max();
+    let off = (should_be_identity - nalgebra::Matrix3::identity())
+        .abs()
+        .max();
     if off > 1e-4 || (r.determinant() - 1.0).abs() > 1e-4 {
         return None;
     }
     // Re-orthonormalise: text files carry 7 digits.
     let rot = Rotation3::from_matrix_eps(&r, 1e-12, 100, Rotation3::identity());
     let t = Vector3::new(mat[(0, 3)], mat[(1, 3)], mat[(2, 3)]);
-    Some(Isometry3::from_parts(Translation3::from(t), UnitQuaternion::from_rotation_matrix(&rot)))
+    Some(Isometry3::from_parts(
+        Translation3::from(t),
+        UnitQuaternion::from_rotation_matrix(&rot),
+    ))
 }
 
 /// Row-major 16 numbers of a pose.
@@ -184,7 +189,10 @@ mod tests {
     #[test]
     fn pose_error_axes() {
         let truth = delta_pose(&Delta::new(0.1, 0.2, 0.3, 1.0, 2.0, 3.0));
-        let est = perturb(&truth, &Delta::new(0.0, 1f64.to_radians(), 0.0, 0.05, 0.0, 0.0));
+        let est = perturb(
+            &truth,
+            &Delta::new(0.0, 1f64.to_radians(), 0.0, 0.05, 0.0, 0.0),
+        );
         let e = PoseError::between(&est, &truth);
         assert!((e.rot_deg[1] - 1.0).abs() < 1e-9);
         assert!(e.rot_deg[0].abs() < 1e-9 && e.rot_deg[2].abs() < 1e-9);
@@ -194,7 +202,14 @@ mod tests {
 
     #[test]
     fn projection_matches_pinhole() {
-        let k = Intrinsics { fx: 700.0, fy: 710.0, cx: 600.0, cy: 180.0, width: 1242, height: 375 };
+        let k = Intrinsics {
+            fx: 700.0,
+            fy: 710.0,
+            cx: 600.0,
+            cy: 180.0,
+            width: 1242,
+            height: 375,
+        };
         let t = delta_pose(&Delta::new(0.02, -0.01, 0.03, 0.1, -0.2, 0.3));
         let p = Projection::new(&k, &t);
         let x = nalgebra::Point3::new(1.0, -0.5, 12.0);

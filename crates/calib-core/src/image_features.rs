@@ -36,9 +36,17 @@ pub struct ImageView<'a> {
 #[derive(Clone, Debug, PartialEq)]
 pub enum ImageError {
     /// The image size differs from the size the estimator was built for.
-    SizeMismatch { expected: (u32, u32), got: (u32, u32) },
+    SizeMismatch {
+        expected: (u32, u32),
+        got: (u32, u32),
+    },
     /// `stride` or the buffer length cannot hold `width × height` pixels.
-    BadLayout { stride: usize, len: usize, width: u32, height: u32 },
+    BadLayout {
+        stride: usize,
+        len: usize,
+        width: u32,
+        height: u32,
+    },
     /// The line detector failed on the image.
     LineDetector(String),
 }
@@ -51,7 +59,12 @@ impl std::fmt::Display for ImageError {
                 "image is {}x{}, the camera is {}x{}",
                 got.0, got.1, expected.0, expected.1
             ),
-            ImageError::BadLayout { stride, len, width, height } => write!(
+            ImageError::BadLayout {
+                stride,
+                len,
+                width,
+                height,
+            } => write!(
                 f,
                 "image buffer of {len} bytes with stride {stride} cannot hold {width}x{height} pixels"
             ),
@@ -75,16 +88,27 @@ pub struct ImageConfig {
     pub fine_sigma_px: f32,
     /// Pixels at the image border where gradients are artefacts of the rectification.
     pub border_px: u32,
+    /// Local-contrast normalisation: each map minus its box mean over this radius (pixels), clamped
+    /// at 0; 0 turns it off. Without it the score favours moving points into cluttered regions
+    /// (vegetation, shadowed road), where any placement is near some line.
+    pub fine_contrast_radius_px: usize,
+    pub coarse_contrast_radius_px: usize,
+    /// Histogram-equalise the grayscale before LSD, so that edges in shadow (tree trunks, cars under
+    /// trees) reach LSD's gradient threshold (the public code equalises twice per channel).
+    pub equalize: bool,
 }
 
 impl Default for ImageConfig {
     fn default() -> Self {
         ImageConfig {
-            lsd_scale: 0.8,
+            lsd_scale: 0.6,
             min_segment_px: 8.0,
             coarse_tau_px: 12.0,
             fine_sigma_px: 2.5,
             border_px: 4,
+            fine_contrast_radius_px: 12,
+            coarse_contrast_radius_px: 0,
+            equalize: true,
         }
     }
 }
@@ -99,7 +123,11 @@ pub struct ScoreMap {
 
 impl ScoreMap {
     pub fn new(width: usize, height: usize) -> Self {
-        ScoreMap { width, height, data: vec![0.0; width * height] }
+        ScoreMap {
+            width,
+            height,
+            data: vec![0.0; width * height],
+        }
     }
 
     /// Bilinear lookup with pixel centres at integer coordinates; 0 outside the image.
@@ -149,6 +177,7 @@ pub struct ImageFeatures {
     fine_lut: Vec<f32>,
     segments: Vec<[f32; 4]>,
     lsd_offset: f64,
+    integral: Vec<f64>,
 }
 
 /// lsdetect subsamples by truncation (small pixel `x` reads original pixel `floor(x / scale)`) but
@@ -192,6 +221,7 @@ impl ImageFeatures {
             fine_lut,
             segments: Vec::with_capacity(4096),
             lsd_offset: lsd_subsample_offset(cfg_scale),
+            integral: vec![0.0; (w + 1) * (h + 1)],
         }
     }
 
@@ -214,13 +244,8 @@ impl ImageFeatures {
         &self.dist2
     }
 
-    /// Process one image into the two maps (both sized `width × height`).
-    pub fn process(
-        &mut self,
-        image: &ImageView<'_>,
-        coarse: &mut ScoreMap,
-        fine: &mut ScoreMap,
-    ) -> Result<ImageStats, ImageError> {
+    /// Check that an image has the size and layout this stage was built for.
+    pub fn check(&self, image: &ImageView<'_>) -> Result<(), ImageError> {
         if image.width as usize != self.width || image.height as usize != self.height {
             return Err(ImageError::SizeMismatch {
                 expected: (self.width as u32, self.height as u32),
@@ -229,7 +254,11 @@ impl ImageFeatures {
         }
         let bpp = image.format.bytes_per_pixel();
         let row_bytes = self.width * bpp;
-        let needed = if self.height == 0 { 0 } else { (self.height - 1) * image.stride + row_bytes };
+        let needed = if self.height == 0 {
+            0
+        } else {
+            (self.height - 1) * image.stride + row_bytes
+        };
         if image.stride < row_bytes || image.data.len() < needed {
             return Err(ImageError::BadLayout {
                 stride: image.stride,
@@ -238,9 +267,34 @@ impl ImageFeatures {
                 height: image.height,
             });
         }
+        Ok(())
+    }
+
+    /// Process one image into the two maps (both sized `width × height`). Rows above `row_start`
+    /// are left blank (0 on both maps): no LiDAR point lands there (above the top ring), and LSD, the
+    /// most expensive step, then skips them.
+    pub fn process(
+        &mut self,
+        image: &ImageView<'_>,
+        row_start: usize,
+        coarse: &mut ScoreMap,
+        fine: &mut ScoreMap,
+    ) -> Result<ImageStats, ImageError> {
+        self.check(image)?;
+        let row_start = row_start.min(self.height.saturating_sub(16));
         self.to_gray(image);
-        let found = lsdetect::detect(&self.gray, self.width, self.height, self.cfg.lsd_scale)
+        let w = self.width;
+        let rows = self.height - row_start;
+        if self.cfg.equalize {
+            equalize(&mut self.gray[row_start * w..]);
+        }
+        let mut found = lsdetect::detect(&self.gray[row_start * w..], w, rows, self.cfg.lsd_scale)
             .map_err(|e| ImageError::LineDetector(e.to_string()))?;
+        for s in &mut found {
+            s.y1 += row_start as f64;
+            s.y2 += row_start as f64;
+        }
+        let b_top = row_start as f64;
         self.segments.clear();
         let b = self.cfg.border_px as f64;
         let (wf, hf) = (self.width as f64, self.height as f64);
@@ -248,7 +302,8 @@ impl ImageFeatures {
             if s.length() < self.cfg.min_segment_px {
                 continue;
             }
-            let inside = |x: f64, y: f64| x >= b && y >= b && x <= wf - 1.0 - b && y <= hf - 1.0 - b;
+            let inside =
+                |x: f64, y: f64| x >= b && y >= b + b_top && x <= wf - 1.0 - b && y <= hf - 1.0 - b;
             if !inside(s.x1, s.y1) && !inside(s.x2, s.y2) {
                 continue;
             }
@@ -271,7 +326,45 @@ impl ImageFeatures {
             coarse.data[i] = c;
             fine.data[i] = f;
         }
-        Ok(ImageStats { segments_detected: found.len(), segments_kept: self.segments.len(), line_pixels })
+        let (rc, rf) = (
+            self.cfg.coarse_contrast_radius_px,
+            self.cfg.fine_contrast_radius_px,
+        );
+        self.subtract_local_mean(&mut coarse.data, rc);
+        self.subtract_local_mean(&mut fine.data, rf);
+        Ok(ImageStats {
+            segments_detected: found.len(),
+            segments_kept: self.segments.len(),
+            line_pixels,
+        })
+    }
+
+    /// `map ← max(0, map − box_mean_r(map))`, by an integral image (exact box means, O(pixels)).
+    fn subtract_local_mean(&mut self, map: &mut [f32], r: usize) {
+        if r == 0 {
+            return;
+        }
+        let (w, h) = (self.width, self.height);
+        let ii = &mut self.integral;
+        let stride = w + 1;
+        for y in 0..h {
+            let mut row = 0.0f64;
+            for x in 0..w {
+                row += map[y * w + x] as f64;
+                ii[(y + 1) * stride + x + 1] = ii[y * stride + x + 1] + row;
+            }
+        }
+        for y in 0..h {
+            let (y0, y1) = (y.saturating_sub(r), (y + r + 1).min(h));
+            for x in 0..w {
+                let (x0, x1) = (x.saturating_sub(r), (x + r + 1).min(w));
+                let sum = ii[y1 * stride + x1] - ii[y0 * stride + x1] - ii[y1 * stride + x0]
+                    + ii[y0 * stride + x0];
+                let mean = sum / ((y1 - y0) * (x1 - x0)) as f64;
+                let v = &mut map[y * w + x];
+                *v = (*v - mean as f32).max(0.0);
+            }
+        }
     }
 
     fn to_gray(&mut self, image: &ImageView<'_>) {
@@ -325,16 +418,49 @@ impl ImageFeatures {
             for y in 0..h {
                 self.col_buf[y] = if self.lines[y * w + x] != 0 { 0.0 } else { inf };
             }
-            edt_1d(&self.col_buf[..h], &mut self.env_out[..h], &mut self.env_v, &mut self.env_z);
+            edt_1d(
+                &self.col_buf[..h],
+                &mut self.env_out[..h],
+                &mut self.env_v,
+                &mut self.env_z,
+            );
             for y in 0..h {
                 self.dist2[y * w + x] = self.env_out[y];
             }
         }
         for y in 0..h {
             self.col_buf[..w].copy_from_slice(&self.dist2[y * w..(y + 1) * w]);
-            edt_1d(&self.col_buf[..w], &mut self.env_out[..w], &mut self.env_v, &mut self.env_z);
+            edt_1d(
+                &self.col_buf[..w],
+                &mut self.env_out[..w],
+                &mut self.env_v,
+                &mut self.env_z,
+            );
             self.dist2[y * w..(y + 1) * w].copy_from_slice(&self.env_out[..w]);
         }
+    }
+}
+
+/// Global histogram equalisation in place.
+fn equalize(gray: &mut [u8]) {
+    let mut hist = [0u32; 256];
+    for &g in gray.iter() {
+        hist[g as usize] += 1;
+    }
+    let n = gray.len() as u64;
+    let mut lut = [0u8; 256];
+    let mut cum = 0u64;
+    let first = hist
+        .iter()
+        .position(|&h| h > 0)
+        .map_or(0, |i| hist[i] as u64);
+    for (i, &h) in hist.iter().enumerate() {
+        cum += h as u64;
+        let denom = n.saturating_sub(first).max(1);
+        lut[i] = ((cum.saturating_sub(first)) * 255 / denom).min(255) as u8;
+    }
+    for g in gray.iter_mut() {
+        *g = lut[*g as usize];
     }
 }
 
@@ -359,7 +485,8 @@ fn edt_1d(f: &[f32], d: &mut [f32], v: &mut [usize], z: &mut [f32]) {
         }
         loop {
             let p = v[k];
-            let s = ((f[q] + (q * q) as f32) - (f[p] + (p * p) as f32)) / (2.0 * (q as f32 - p as f32));
+            let s =
+                ((f[q] + (q * q) as f32) - (f[p] + (p * p) as f32)) / (2.0 * (q as f32 - p as f32));
             if s <= z[k] && k > 0 {
                 k -= 1;
                 continue;
@@ -394,8 +521,10 @@ mod tests {
     use super::*;
 
     fn brute(lines: &[u8], w: usize, h: usize) -> Vec<f32> {
-        let pts: Vec<(usize, usize)> =
-            (0..w * h).filter(|&i| lines[i] != 0).map(|i| (i % w, i / w)).collect();
+        let pts: Vec<(usize, usize)> = (0..w * h)
+            .filter(|&i| lines[i] != 0)
+            .map(|i| (i % w, i / w))
+            .collect();
         (0..w * h)
             .map(|i| {
                 let (x, y) = (i % w, i / w);
@@ -416,14 +545,21 @@ mod tests {
         let mut f = ImageFeatures::new(w as u32, h as u32, ImageConfig::default());
         let mut seed = 12345u64;
         for _ in 0..20 {
-            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             let i = (seed >> 33) as usize % (w * h);
             f.lines[i] = 1;
         }
         f.distance_transform();
         let want = brute(&f.lines, w, h);
         for i in 0..w * h {
-            assert!((f.dist2[i] - want[i]).abs() < 1e-3, "pixel {i}: {} vs {}", f.dist2[i], want[i]);
+            assert!(
+                (f.dist2[i] - want[i]).abs() < 1e-3,
+                "pixel {i}: {} vs {}",
+                f.dist2[i],
+                want[i]
+            );
         }
     }
 
@@ -440,8 +576,14 @@ mod tests {
         let mut f = ImageFeatures::new(w, h, ImageConfig::default());
         let mut c = ScoreMap::new(w as usize, h as usize);
         let mut fi = ScoreMap::new(w as usize, h as usize);
-        let view = ImageView { width: w, height: h, stride: w as usize, format: PixelFormat::Gray8, data: &img };
-        let stats = f.process(&view, &mut c, &mut fi).expect("valid image");
+        let view = ImageView {
+            width: w,
+            height: h,
+            stride: w as usize,
+            format: PixelFormat::Gray8,
+            data: &img,
+        };
+        let stats = f.process(&view, 0, &mut c, &mut fi).expect("valid image");
         assert!(stats.segments_kept >= 4, "{stats:?}");
         // The edge between x=49 and x=50 sits at x = 49.5.
         let on = fi.sample(49.5, 60.0);
@@ -457,9 +599,27 @@ mod tests {
         let mut c = ScoreMap::new(10, 10);
         let mut fi = ScoreMap::new(10, 10);
         let buf = vec![0u8; 50];
-        let v = ImageView { width: 10, height: 10, stride: 10, format: PixelFormat::Gray8, data: &buf };
-        assert!(matches!(f.process(&v, &mut c, &mut fi), Err(ImageError::BadLayout { .. })));
-        let v = ImageView { width: 9, height: 10, stride: 9, format: PixelFormat::Gray8, data: &buf };
-        assert!(matches!(f.process(&v, &mut c, &mut fi), Err(ImageError::SizeMismatch { .. })));
+        let v = ImageView {
+            width: 10,
+            height: 10,
+            stride: 10,
+            format: PixelFormat::Gray8,
+            data: &buf,
+        };
+        assert!(matches!(
+            f.process(&v, 0, &mut c, &mut fi),
+            Err(ImageError::BadLayout { .. })
+        ));
+        let v = ImageView {
+            width: 9,
+            height: 10,
+            stride: 9,
+            format: PixelFormat::Gray8,
+            data: &buf,
+        };
+        assert!(matches!(
+            f.process(&v, 0, &mut c, &mut fi),
+            Err(ImageError::SizeMismatch { .. })
+        ));
     }
 }

@@ -14,7 +14,10 @@ pub mod ndt;
 pub mod score;
 pub mod search;
 
-pub use estimator::{CalibrationState, Estimator, EstimatorConfig, FrameReport, LocalMapStatus, UpdateError};
+pub use estimator::{
+    CalibrationState, Estimator, EstimatorConfig, FrameReport, LocalMapStatus, Prepared,
+    UpdateError,
+};
 pub use geometry::{Intrinsics, Pose, PoseError};
 pub use image_features::{ImageView, PixelFormat};
 pub use lidar_features::ScanView;

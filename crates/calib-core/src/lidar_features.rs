@@ -21,7 +21,11 @@ pub enum RingMode {
     /// ring-major.
     ScanOrder,
     /// Bin the elevation angle into `rings` equal rows between `min_deg` and `max_deg`.
-    Elevation { rings: u32, min_deg: f32, max_deg: f32 },
+    Elevation {
+        rings: u32,
+        min_deg: f32,
+        max_deg: f32,
+    },
 }
 
 /// Tunables of the LiDAR side.
@@ -39,6 +43,8 @@ pub struct LidarConfig {
     pub vertical_jump_rel: f32,
     /// Across rings, the same for horizontal line points (1.5× stricter, as in the public code).
     pub horizontal_jump_rel: f32,
+    /// …and in any case by at least this much (metres): vegetation and wire mesh jump by less.
+    pub min_jump_m: f32,
     /// Filter 1: a candidate survives when one of its neighbours on the adjacent rings is closer than
     /// `max(neighbour_min_m, neighbour_rel · range)` in 3D.
     pub neighbour_rel: f32,
@@ -47,6 +53,15 @@ pub struct LidarConfig {
     pub min_cluster_points: usize,
     /// Filter 2: clusters whose projection spans fewer pixels are dropped (the paper's 8 px).
     pub min_line_px: f32,
+    /// Sweep rate (Hz) and the azimuth (radians, LiDAR frame) the sensor faces when the camera fires;
+    /// used to undo the motion distortion of the sweep. KITTI: 10 Hz, triggered facing forward.
+    pub rate_hz: f64,
+    pub trigger_azimuth: f32,
+    pub deskew: bool,
+    /// Filter 2: a vertical line must cover at least this many consecutive rings; a horizontal one at
+    /// most `max_horizontal_rings` rings (a line, not a blob).
+    pub min_vertical_rings: usize,
+    pub max_horizontal_rings: usize,
     /// Candidates must project at least this far inside the image (pixels, may be negative to keep
     /// points just outside).
     pub image_margin_px: f32,
@@ -63,10 +78,16 @@ impl Default for LidarConfig {
             max_range_m: 80.0,
             vertical_jump_rel: 1.0 / 12.0,
             horizontal_jump_rel: 1.5 / 12.0,
+            min_jump_m: 0.0,
             neighbour_rel: 0.03,
             neighbour_min_m: 0.1,
             min_cluster_points: 3,
             min_line_px: 8.0,
+            rate_hz: 10.0,
+            trigger_azimuth: 0.0,
+            deskew: true,
+            min_vertical_rings: 4,
+            max_horizontal_rings: 2,
             image_margin_px: -40.0,
         }
     }
@@ -82,7 +103,11 @@ pub struct PointsSoA {
 
 impl PointsSoA {
     pub fn with_capacity(n: usize) -> Self {
-        PointsSoA { x: Vec::with_capacity(n), y: Vec::with_capacity(n), z: Vec::with_capacity(n) }
+        PointsSoA {
+            x: Vec::with_capacity(n),
+            y: Vec::with_capacity(n),
+            z: Vec::with_capacity(n),
+        }
     }
     pub fn len(&self) -> usize {
         self.x.len()
@@ -135,7 +160,10 @@ pub struct LineCloud {
 
 impl LineCloud {
     pub fn with_capacity(n: usize) -> Self {
-        LineCloud { horizontal: PointsSoA::with_capacity(n), vertical: PointsSoA::with_capacity(n) }
+        LineCloud {
+            horizontal: PointsSoA::with_capacity(n),
+            vertical: PointsSoA::with_capacity(n),
+        }
     }
     pub fn clear(&mut self) {
         self.horizontal.clear();
@@ -177,7 +205,9 @@ impl std::fmt::Display for ScanError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             ScanError::Empty => write!(f, "scan has no points"),
-            ScanError::NonFinite { index } => write!(f, "point {index} has a non-finite coordinate"),
+            ScanError::NonFinite { index } => {
+                write!(f, "point {index} has a non-finite coordinate")
+            }
         }
     }
 }
@@ -196,7 +226,11 @@ fn edge_point(fg: [f32; 4], bg: [f32; 4]) -> [f32; 3] {
     if rf <= 0.0 || rb <= 0.0 {
         return [fg[0], fg[1], fg[2]];
     }
-    let mid = [fg[0] / rf + bg[0] / rb, fg[1] / rf + bg[1] / rb, fg[2] / rf + bg[2] / rb];
+    let mid = [
+        fg[0] / rf + bg[0] / rb,
+        fg[1] / rf + bg[1] / rb,
+        fg[2] / rf + bg[2] / rb,
+    ];
     let n = (mid[0] * mid[0] + mid[1] * mid[1] + mid[2] * mid[2]).sqrt();
     [mid[0] / n * rf, mid[1] / n * rf, mid[2] / n * rf]
 }
@@ -217,6 +251,8 @@ pub struct LidarFeatures {
     background: Vec<u32>,
     stack: Vec<u32>,
     members: Vec<u32>,
+    /// +1 when the azimuth grows along the scan order (counter-clockwise), −1 otherwise.
+    spin: f32,
 }
 
 /// Candidate kinds by the side their background lies on: the ring above / below (horizontal line
@@ -246,11 +282,48 @@ impl LidarFeatures {
             background: vec![NONE; cells],
             stack: Vec::with_capacity(cells),
             members: Vec::with_capacity(cells),
+            spin: 1.0,
         }
     }
 
     pub fn config(&self) -> &LidarConfig {
         &self.cfg
+    }
+
+    /// Undo the sweep's motion distortion on extracted line points: a point at azimuth `θ` was measured
+    /// `δt = spin · wrap(θ − trigger) / (2π · rate)` after the moment the camera fired (the sensor faced
+    /// `trigger_azimuth`), while the sensor moved by `motion` per `period_s`. At 10 m/s the uncorrected
+    /// shift reaches 0.4° at the image border for points 10 m away, and it is the same sign on both
+    /// sides: it looks like a yaw error. `motion` maps points of this scan into the previous scan's frame.
+    pub fn deskew(
+        &self,
+        out: &mut LineCloud,
+        motion: &Pose,
+        period_s: f64,
+        rate_hz: f64,
+        trigger_azimuth: f32,
+    ) {
+        let v = motion.translation.vector / period_s;
+        let w = motion.rotation.scaled_axis() / period_s;
+        if v.norm() < 1e-6 && w.norm() < 1e-9 {
+            return;
+        }
+        let omega = std::f64::consts::TAU * rate_hz;
+        for cloud in [&mut out.horizontal, &mut out.vertical] {
+            for i in 0..cloud.len() {
+                let (x, y, z) = (cloud.x[i] as f64, cloud.y[i] as f64, cloud.z[i] as f64);
+                let mut d = y.atan2(x) - trigger_azimuth as f64;
+                d = (d + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+                    - std::f64::consts::PI;
+                let dt = self.spin as f64 * d / omega;
+                // The pose at time dt relative to the trigger: exp(dt·ξ) with ξ the velocity twist.
+                let rot = nalgebra::UnitQuaternion::from_scaled_axis(w * dt);
+                let p = rot * nalgebra::Vector3::new(x, y, z) + v * dt;
+                cloud.x[i] = p.x as f32;
+                cloud.y[i] = p.y as f32;
+                cloud.z[i] = p.z as f32;
+            }
+        }
     }
 
     /// Check a scan: every coordinate finite, at least one point.
@@ -276,7 +349,10 @@ impl LidarFeatures {
     ) -> LidarStats {
         out.clear();
         let pts = &scan.points[..scan.points.len().min(self.max_points)];
-        let mut stats = LidarStats { points_in: scan.points.len(), ..Default::default() };
+        let mut stats = LidarStats {
+            points_in: scan.points.len(),
+            ..Default::default()
+        };
         let (rings, cols) = self.assign_rings(pts);
         stats.rings = rings;
         stats.columns = cols;
@@ -315,7 +391,8 @@ impl LidarFeatures {
             stats.in_view += 1;
             let row = self.ring_rank[self.ring_of[i] as usize] as usize;
             let az = y.atan2(x);
-            let col = ((((az + std::f32::consts::PI) / two_pi) * cols as f32) as usize).min(cols - 1);
+            let col =
+                ((((az + std::f32::consts::PI) / two_pi) * cols as f32) as usize).min(cols - 1);
             let c = row * cols + col;
             if self.cell[c] == NONE || r < self.range[c] {
                 self.cell[c] = i as u32;
@@ -341,10 +418,16 @@ impl LidarFeatures {
         }
         if rings < 2 {
             let (count, lo, hi) = match self.cfg.ring_mode {
-                RingMode::Elevation { rings, min_deg, max_deg } => (rings, min_deg, max_deg),
-                RingMode::ScanOrder => {
-                    (self.cfg.fallback_rings, self.cfg.fallback_min_deg, self.cfg.fallback_max_deg)
-                }
+                RingMode::Elevation {
+                    rings,
+                    min_deg,
+                    max_deg,
+                } => (rings, min_deg, max_deg),
+                RingMode::ScanOrder => (
+                    self.cfg.fallback_rings,
+                    self.cfg.fallback_min_deg,
+                    self.cfg.fallback_max_deg,
+                ),
             };
             rings = self.rings_from_elevation(pts, count as usize, lo, hi);
         }
@@ -364,9 +447,14 @@ impl LidarFeatures {
             *o = i as u16;
         }
         let mean = |r: usize, s: &Self| {
-            if s.ring_count[r] == 0 { f64::NEG_INFINITY } else { s.ring_elev_sum[r] / s.ring_count[r] as f64 }
+            if s.ring_count[r] == 0 {
+                f64::NEG_INFINITY
+            } else {
+                s.ring_elev_sum[r] / s.ring_count[r] as f64
+            }
         };
-        order[..rings].sort_unstable_by(|&a, &b| mean(b as usize, self).total_cmp(&mean(a as usize, self)));
+        order[..rings]
+            .sort_unstable_by(|&a, &b| mean(b as usize, self).total_cmp(&mean(a as usize, self)));
         for (row, &ring) in order[..rings].iter().enumerate() {
             self.ring_rank[ring as usize] = row as u16;
         }
@@ -376,7 +464,11 @@ impl LidarFeatures {
         per_ring[..rings].sort_unstable();
         let median = per_ring[rings / 2] as usize;
         let cols = median.clamp(64, MAX_COLS);
-        let cols = if cols * rings > MAX_RINGS * MAX_COLS { MAX_RINGS * MAX_COLS / rings } else { cols };
+        let cols = if cols * rings > MAX_RINGS * MAX_COLS {
+            MAX_RINGS * MAX_COLS / rings
+        } else {
+            cols
+        };
         (rings, cols)
     }
 
@@ -393,6 +485,7 @@ impl LidarFeatures {
             prev = az;
         }
         let dir = if votes >= 0 { 1.0f32 } else { -1.0 };
+        self.spin = dir;
         let mut ring = 0usize;
         let mut prev = f32::NAN;
         for (i, p) in pts.iter().enumerate() {
@@ -416,14 +509,24 @@ impl LidarFeatures {
         rings
     }
 
-    fn rings_from_elevation(&mut self, pts: &[[f32; 4]], rings: usize, lo_deg: f32, hi_deg: f32) -> usize {
+    fn rings_from_elevation(
+        &mut self,
+        pts: &[[f32; 4]],
+        rings: usize,
+        lo_deg: f32,
+        hi_deg: f32,
+    ) -> usize {
         let rings = rings.clamp(2, MAX_RINGS);
         let (lo, hi) = (lo_deg.to_radians(), hi_deg.to_radians());
         let span = (hi - lo).max(1e-3);
         for (i, p) in pts.iter().enumerate() {
             let e = p[2].atan2((p[0] * p[0] + p[1] * p[1]).sqrt());
             let r = (((e - lo) / span) * (rings as f32 - 1.0)).round();
-            self.ring_of[i] = if r.is_finite() { r.clamp(0.0, rings as f32 - 1.0) as u16 } else { 0 };
+            self.ring_of[i] = if r.is_finite() {
+                r.clamp(0.0, rings as f32 - 1.0) as u16
+            } else {
+                0
+            };
         }
         rings
     }
@@ -447,7 +550,14 @@ impl LidarFeatures {
     /// The closest (in range) valid cell on an adjacent ring within one column: a jump is only real
     /// when every nearby cell is far.
     #[inline]
-    fn cross_neighbour(&self, row: usize, col: usize, rings: usize, cols: usize, step: isize) -> Option<usize> {
+    fn cross_neighbour(
+        &self,
+        row: usize,
+        col: usize,
+        rings: usize,
+        cols: usize,
+        step: isize,
+    ) -> Option<usize> {
         let r = row as isize + step;
         if r < 0 || r >= rings as isize {
             return None;
@@ -476,12 +586,21 @@ impl LidarFeatures {
                     continue;
                 }
                 let r = self.range[idx];
-                let far = |n: Option<usize>, rel: f32| n.filter(|&n| self.range[n] - r > r * rel);
+                let min_jump = self.cfg.min_jump_m;
+                let far = |n: Option<usize>, rel: f32| {
+                    n.filter(|&n| self.range[n] - r > (r * rel).max(min_jump))
+                };
                 let sides = [
                     (far(self.ring_neighbour(row, col, cols, -1), tv), V_LEFT),
                     (far(self.ring_neighbour(row, col, cols, 1), tv), V_RIGHT),
-                    (far(self.cross_neighbour(row, col, rings, cols, -1), th), H_UP),
-                    (far(self.cross_neighbour(row, col, rings, cols, 1), th), H_DOWN),
+                    (
+                        far(self.cross_neighbour(row, col, rings, cols, -1), th),
+                        H_UP,
+                    ),
+                    (
+                        far(self.cross_neighbour(row, col, rings, cols, 1), th),
+                        H_DOWN,
+                    ),
                 ];
                 let mut kind = 0u8;
                 let mut bg = NONE;
@@ -513,7 +632,13 @@ impl LidarFeatures {
     /// Filter 1: drop a candidate when every point on the rings above and below it (the 8-neighbourhood
     /// less the two cells of its own ring, which always include the far side of its own jump) is
     /// farther than the threshold. Ground points at a cross-ring jump and lone returns fall here.
-    fn filter_isolated(&mut self, pts: &[[f32; 4]], rings: usize, cols: usize, stats: &mut LidarStats) {
+    fn filter_isolated(
+        &mut self,
+        pts: &[[f32; 4]],
+        rings: usize,
+        cols: usize,
+        stats: &mut LidarStats,
+    ) {
         for row in 0..rings {
             for col in 0..cols {
                 let idx = row * cols + col;
@@ -540,7 +665,8 @@ impl LidarFeatures {
                             continue;
                         }
                         let q = pts[n as usize];
-                        let d2 = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
+                        let d2 =
+                            (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
                         if d2 < thr2 {
                             near = true;
                             break 'outer;
@@ -578,7 +704,11 @@ impl LidarFeatures {
         for side in [H_UP, H_DOWN, V_LEFT, V_RIGHT] {
             self.label[..rings * cols].fill(NONE);
             let mut next_label = 0u32;
-            let (dr_max, dc_max) = if side & KIND_H != 0 { (1isize, 2isize) } else { (2, 1) };
+            let (dr_max, dc_max) = if side & KIND_H != 0 {
+                (1isize, 2isize)
+            } else {
+                (2, 1)
+            };
             for start in 0..rings * cols {
                 if self.kind[start] & side == 0 || self.label[start] != NONE {
                     continue;
@@ -607,7 +737,9 @@ impl LidarFeatures {
                                 continue;
                             }
                             let q = pts[self.cell[n] as usize];
-                            let d2 = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
+                            let d2 = (p[0] - q[0]).powi(2)
+                                + (p[1] - q[1]).powi(2)
+                                + (p[2] - q[2]).powi(2);
                             if d2 < gap * gap {
                                 self.label[n] = next_label;
                                 self.stack.push(n as u32);
@@ -619,7 +751,25 @@ impl LidarFeatures {
                 if self.members.len() < self.cfg.min_cluster_points {
                     continue;
                 }
-                let (mut umin, mut umax, mut vmin, mut vmax) = (f32::MAX, f32::MIN, f32::MAX, f32::MIN);
+                let (mut rmin, mut rmax) = (usize::MAX, 0usize);
+                for &c in &self.members {
+                    let row = c as usize / cols;
+                    rmin = rmin.min(row);
+                    rmax = rmax.max(row);
+                }
+                let rows_spanned = rmax + 1 - rmin;
+                let line_shaped = if side & KIND_V != 0 {
+                    // Most rings of the span present: scattered jumps in a mesh fence are not a line.
+                    rows_spanned >= self.cfg.min_vertical_rings
+                        && 3 * self.members.len() >= 2 * rows_spanned
+                } else {
+                    rows_spanned <= self.cfg.max_horizontal_rings
+                };
+                if !line_shaped {
+                    continue;
+                }
+                let (mut umin, mut umax, mut vmin, mut vmax) =
+                    (f32::MAX, f32::MIN, f32::MAX, f32::MIN);
                 for &c in &self.members {
                     let p = pts[self.cell[c as usize] as usize];
                     let w = m[8] * p[0] + m[9] * p[1] + m[10] * p[2] + m[11];
@@ -634,11 +784,19 @@ impl LidarFeatures {
                 if extent < self.cfg.min_line_px {
                     continue;
                 }
-                let dst = if side & KIND_H != 0 { &mut out.horizontal } else { &mut out.vertical };
+                let dst = if side & KIND_H != 0 {
+                    &mut out.horizontal
+                } else {
+                    &mut out.vertical
+                };
                 for &c in &self.members {
                     let p = pts[self.cell[c as usize] as usize];
                     let bg = self.background[c as usize];
-                    let q = if bg == NONE { [p[0], p[1], p[2]] } else { edge_point(p, pts[bg as usize]) };
+                    let q = if bg == NONE {
+                        [p[0], p[1], p[2]]
+                    } else {
+                        edge_point(p, pts[bg as usize])
+                    };
                     dst.push(q);
                 }
             }

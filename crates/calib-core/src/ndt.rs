@@ -83,7 +83,9 @@ impl VoxelTable {
 
     /// Insert a point; `false` when the table is full (the point is then ignored).
     fn add(&mut self, p: [f32; 3]) -> bool {
-        let Some(key) = self.key_of(p) else { return false };
+        let Some(key) = self.key_of(p) else {
+            return false;
+        };
         let mut i = Self::hash(key) & self.mask;
         loop {
             let k = self.keys[i];
@@ -140,6 +142,10 @@ pub struct NdtConfig {
     pub min_points_per_cell: u32,
     /// Registration fails when fewer source points than this share find a matching cell.
     pub min_match_ratio: f64,
+    /// Points within this height (metres) above the ground are left out. The rings on the road are
+    /// circles around the sensor: they move with it, so NDT cells on the ground pull every
+    /// registration towards zero motion (measured on the synthetic street: 1 m of travel came out as 1 cm).
+    pub ground_band_m: f32,
 }
 
 impl Default for NdtConfig {
@@ -149,9 +155,10 @@ impl Default for NdtConfig {
             source_voxel_m: 1.0,
             max_range_m: 60.0,
             max_iterations: 30,
-            epsilon: 1e-4,
+            epsilon: 1e-6,
             min_points_per_cell: 5,
             min_match_ratio: 0.3,
+            ground_band_m: 0.3,
         }
     }
 }
@@ -184,10 +191,17 @@ impl std::fmt::Display for NdtError {
         match self {
             NdtError::NoTarget => write!(f, "no target scan"),
             NdtError::TooFewPoints { source, cells } => {
-                write!(f, "too few points to register ({source} source points, {cells} target cells)")
+                write!(
+                    f,
+                    "too few points to register ({source} source points, {cells} target cells)"
+                )
             }
             NdtError::PoorOverlap { match_ratio } => {
-                write!(f, "scans do not overlap ({:.0}% of points matched)", match_ratio * 100.0)
+                write!(
+                    f,
+                    "scans do not overlap ({:.0}% of points matched)",
+                    match_ratio * 100.0
+                )
             }
             NdtError::Degenerate => write!(f, "registration is degenerate"),
         }
@@ -196,62 +210,69 @@ impl std::fmt::Display for NdtError {
 
 impl std::error::Error for NdtError {}
 
-/// NDT registration with two preallocated tables: the target's cells and the source's voxels.
-pub struct Ndt {
-    cfg: NdtConfig,
-    target: VoxelTable,
-    cells: Vec<Option<Cell>>,
-    target_cells: usize,
-    source_table: VoxelTable,
-    source: Vec<[f32; 3]>,
-    has_target: bool,
+/// Ground height below the sensor: the 10th percentile of z among points within 20 m horizontally
+/// (a histogram in 5 cm bins from −6 m to +2 m; no allocation).
+fn ground_height(points: &[[f32; 4]]) -> f32 {
+    const LO: f32 = -6.0;
+    const BIN: f32 = 0.05;
+    let mut hist = [0u32; 160];
+    let mut n = 0u32;
+    for p in points {
+        if p[0] * p[0] + p[1] * p[1] < 400.0 {
+            let b = ((p[2] - LO) / BIN).floor();
+            if (0.0..160.0).contains(&b) {
+                hist[b as usize] += 1;
+                n += 1;
+            }
+        }
+    }
+    let target = n / 10;
+    let mut cum = 0;
+    for (i, &h) in hist.iter().enumerate() {
+        cum += h;
+        if cum > target {
+            return LO + i as f32 * BIN;
+        }
+    }
+    f32::NEG_INFINITY
 }
 
-impl Ndt {
-    pub fn new(cfg: NdtConfig) -> Self {
-        let target = VoxelTable::new(17, cfg.resolution_m);
-        let source_table = VoxelTable::new(17, cfg.source_voxel_m);
-        let n = target.keys.len();
-        Ndt {
+/// One resolution of the target: voxel moments and the cells derived from them.
+struct TargetGrid {
+    table: VoxelTable,
+    cells: Vec<Option<Cell>>,
+    count: usize,
+    res: f32,
+}
+
+impl TargetGrid {
+    fn new(res: f32) -> Self {
+        let table = VoxelTable::new(17, res);
+        let n = table.keys.len();
+        TargetGrid {
+            table,
             cells: vec![None; n],
-            target,
-            target_cells: 0,
-            source: Vec::with_capacity(source_table.keys.len() / 2),
-            source_table,
-            has_target: false,
-            cfg,
+            count: 0,
+            res,
         }
     }
 
-    pub fn config(&self) -> &NdtConfig {
-        &self.cfg
-    }
-
-    pub fn has_target(&self) -> bool {
-        self.has_target
-    }
-
-    pub fn clear_target(&mut self) {
-        self.has_target = false;
-    }
-
-    /// Build the target distributions from a scan.
-    pub fn set_target(&mut self, points: &[[f32; 4]]) {
-        for &u in &self.target.used {
+    fn build(&mut self, points: &[[f32; 4]], max_range: f32, min_points: u32, min_z: f32) {
+        for &u in &self.table.used {
             self.cells[u as usize] = None;
         }
-        self.target.clear();
-        let r2 = self.cfg.max_range_m * self.cfg.max_range_m;
+        self.table.clear();
+        let r2 = max_range * max_range;
         for p in points {
             let q = [p[0], p[1], p[2]];
-            if q[0] * q[0] + q[1] * q[1] + q[2] * q[2] <= r2 {
-                self.target.add(q);
+            if q[2] >= min_z && q[0] * q[0] + q[1] * q[1] + q[2] * q[2] <= r2 {
+                self.table.add(q);
             }
         }
         let mut n = 0;
-        for &u in &self.target.used {
-            let s = self.target.slots[u as usize];
-            if s.count < self.cfg.min_points_per_cell {
+        for &u in &self.table.used {
+            let s = self.table.slots[u as usize];
+            if s.count < min_points {
                 continue;
             }
             let c = s.count as f64;
@@ -274,12 +295,65 @@ impl Ndt {
             let lmax = eig.eigenvalues.max().max(1e-6);
             let floor = (0.01 * lmax).max(0.02 * 0.02);
             let lam = eig.eigenvalues.map(|l| 1.0 / l.max(floor));
-            let info = eig.eigenvectors * Matrix3::from_diagonal(&lam) * eig.eigenvectors.transpose();
+            let info =
+                eig.eigenvectors * Matrix3::from_diagonal(&lam) * eig.eigenvectors.transpose();
             self.cells[u as usize] = Some(Cell { mean, info });
             n += 1;
         }
-        self.target_cells = n;
-        self.has_target = n > 0;
+        self.count = n;
+    }
+}
+
+/// NDT registration on preallocated tables: the target at two resolutions (coarse first, so a metre
+/// of motion along a corridor, where walls and road say nothing, is still within reach) and the
+/// source's voxels.
+pub struct Ndt {
+    cfg: NdtConfig,
+    levels: [TargetGrid; 2],
+    source_table: VoxelTable,
+    source: Vec<[f32; 3]>,
+    has_target: bool,
+}
+
+impl Ndt {
+    pub fn new(cfg: NdtConfig) -> Self {
+        let source_table = VoxelTable::new(17, cfg.source_voxel_m);
+        Ndt {
+            levels: [
+                TargetGrid::new(cfg.resolution_m * 2.0),
+                TargetGrid::new(cfg.resolution_m),
+            ],
+            source: Vec::with_capacity(source_table.keys.len() / 2),
+            source_table,
+            has_target: false,
+            cfg,
+        }
+    }
+
+    pub fn config(&self) -> &NdtConfig {
+        &self.cfg
+    }
+
+    pub fn has_target(&self) -> bool {
+        self.has_target
+    }
+
+    pub fn clear_target(&mut self) {
+        self.has_target = false;
+    }
+
+    /// Build the target distributions from a scan.
+    pub fn set_target(&mut self, points: &[[f32; 4]]) {
+        let min_z = ground_height(points) + self.cfg.ground_band_m;
+        for level in &mut self.levels {
+            level.build(
+                points,
+                self.cfg.max_range_m,
+                self.cfg.min_points_per_cell,
+                min_z,
+            );
+        }
+        self.has_target = self.levels[1].count > 0;
     }
 
     /// Register `points` (source) onto the target, starting from `initial` (source → target).
@@ -288,42 +362,64 @@ impl Ndt {
             return Err(NdtError::NoTarget);
         }
         self.downsample_source(points);
-        if self.source.len() < 50 || self.target_cells < 20 {
-            return Err(NdtError::TooFewPoints { source: self.source.len(), cells: self.target_cells });
+        let cells = self.levels[1].count;
+        if self.source.len() < 50 || cells < 20 {
+            return Err(NdtError::TooFewPoints {
+                source: self.source.len(),
+                cells,
+            });
         }
         let mut t = *initial;
         let mut converged = false;
         let mut iterations = 0;
         let mut ratio = 0.0;
-        for it in 0..self.cfg.max_iterations {
-            iterations = it + 1;
-            let (h, g, matched) = self.normal_equations(&t);
-            ratio = matched as f64 / self.source.len() as f64;
-            let damped = h + Matrix6::identity() * (1e-6 * h.trace().max(1e-9));
-            let Some(chol) = damped.cholesky() else { return Err(NdtError::Degenerate) };
-            let step: Vector6<f64> = -chol.solve(&g);
-            // Trust region: consecutive scans are at most a few metres and degrees apart.
-            let scale = (step.fixed_rows::<3>(0).norm() / 0.1).max(step.fixed_rows::<3>(3).norm() / 1.0).max(1.0);
-            let step = step / scale;
-            t = delta_pose(&Delta::from(step)) * t;
-            if step.norm() < self.cfg.epsilon {
-                converged = true;
-                break;
+        for level in 0..2 {
+            converged = false;
+            let budget = if level == 0 {
+                self.cfg.max_iterations / 3
+            } else {
+                self.cfg.max_iterations
+            };
+            for _ in 0..budget {
+                iterations += 1;
+                let (h, g, matched) = self.normal_equations(&self.levels[level], &t);
+                ratio = matched as f64 / self.source.len() as f64;
+                let damped = h + Matrix6::identity() * (1e-6 * h.trace().max(1e-9));
+                let Some(chol) = damped.cholesky() else {
+                    return Err(NdtError::Degenerate);
+                };
+                let step: Vector6<f64> = -chol.solve(&g);
+                // Trust region: consecutive scans are at most a few metres and degrees apart.
+                let scale = (step.fixed_rows::<3>(0).norm() / 0.1)
+                    .max(step.fixed_rows::<3>(3).norm() / 1.0)
+                    .max(1.0);
+                let step = step / scale;
+                t = delta_pose(&Delta::from(step)) * t;
+                if step.norm() < self.cfg.epsilon {
+                    converged = true;
+                    break;
+                }
             }
         }
         if ratio < self.cfg.min_match_ratio {
             return Err(NdtError::PoorOverlap { match_ratio: ratio });
         }
-        Ok(NdtResult { transform: t, iterations, match_ratio: ratio, converged })
+        Ok(NdtResult {
+            transform: t,
+            iterations,
+            match_ratio: ratio,
+            converged,
+        })
     }
 
     fn downsample_source(&mut self, points: &[[f32; 4]]) {
         self.source_table.clear();
         let r2 = self.cfg.max_range_m * self.cfg.max_range_m;
+        let min_z = ground_height(points) + self.cfg.ground_band_m;
         for p in points {
             let q = [p[0], p[1], p[2]];
             let d2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2];
-            if d2 <= r2 && d2 > 1.0 {
+            if q[2] >= min_z && d2 <= r2 && d2 > 1.0 {
                 self.source_table.add(q);
             }
         }
@@ -331,26 +427,42 @@ impl Ndt {
         for &u in &self.source_table.used {
             let s = self.source_table.slots[u as usize];
             let c = s.count as f64;
-            self.source.push([(s.sum[0] / c) as f32, (s.sum[1] / c) as f32, (s.sum[2] / c) as f32]);
+            self.source.push([
+                (s.sum[0] / c) as f32,
+                (s.sum[1] / c) as f32,
+                (s.sum[2] / c) as f32,
+            ]);
         }
     }
 
-    fn normal_equations(&self, t: &Pose) -> (Matrix6<f64>, Vector6<f64>, usize) {
+    fn normal_equations(&self, grid: &TargetGrid, t: &Pose) -> (Matrix6<f64>, Vector6<f64>, usize) {
         let mut h = Matrix6::zeros();
         let mut g = Vector6::zeros();
         let mut matched = 0;
-        let res = self.cfg.resolution_m;
+        let res = grid.res;
         // Cauchy scale in Mahalanobis units.
         let c2 = 9.0;
         for p in &self.source {
             let q = t * nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
             let qf = [q.x as f32, q.y as f32, q.z as f32];
             let mut best: Option<(f64, Vector3<f64>, Matrix3<f64>)> = None;
-            for off in [[0.0, 0.0, 0.0], [res, 0.0, 0.0], [-res, 0.0, 0.0], [0.0, res, 0.0], [0.0, -res, 0.0], [0.0, 0.0, res], [0.0, 0.0, -res]] {
+            for off in [
+                [0.0, 0.0, 0.0],
+                [res, 0.0, 0.0],
+                [-res, 0.0, 0.0],
+                [0.0, res, 0.0],
+                [0.0, -res, 0.0],
+                [0.0, 0.0, res],
+                [0.0, 0.0, -res],
+            ] {
                 let probe = [qf[0] + off[0], qf[1] + off[1], qf[2] + off[2]];
-                let Some(key) = self.target.key_of(probe) else { continue };
-                let Some(i) = self.target.find(key) else { continue };
-                let Some(cell) = &self.cells[i] else { continue };
+                let Some(key) = grid.table.key_of(probe) else {
+                    continue;
+                };
+                let Some(i) = grid.table.find(key) else {
+                    continue;
+                };
+                let Some(cell) = &grid.cells[i] else { continue };
                 let r = q.coords - cell.mean;
                 let m2 = r.dot(&(cell.info * r));
                 if best.as_ref().is_none_or(|b| m2 < b.0) {
@@ -390,7 +502,9 @@ mod tests {
         let mut pts = Vec::new();
         let mut s = 7u64;
         let mut rnd = || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((s >> 33) as f32 / (1u64 << 31) as f32) - 0.5
         };
         for i in 0..120 {
@@ -404,13 +518,37 @@ mod tests {
         for j in 0..40 {
             for k in 0..12 {
                 let ang = k as f32 * 0.5;
-                pts.push([6.0 + 0.2 * ang.cos(), 2.0 + 0.2 * ang.sin(), j as f32 * 0.1 - 1.8, 0.0]);
-                pts.push([-4.0 + 0.3 * ang.cos(), -3.0 + 0.3 * ang.sin(), j as f32 * 0.1 - 1.8, 0.0]);
+                pts.push([
+                    6.0 + 0.2 * ang.cos(),
+                    2.0 + 0.2 * ang.sin(),
+                    j as f32 * 0.1 - 1.8,
+                    0.0,
+                ]);
+                pts.push([
+                    -4.0 + 0.3 * ang.cos(),
+                    -3.0 + 0.3 * ang.sin(),
+                    j as f32 * 0.1 - 1.8,
+                    0.0,
+                ]);
             }
         }
         for j in 0..60 {
             for k in 0..60 {
-                pts.push([20.0 + 0.01 * rnd(), j as f32 * 0.3 - 8.0, k as f32 * 0.1 - 1.8, 0.0]);
+                pts.push([
+                    20.0 + 0.01 * rnd(),
+                    j as f32 * 0.3 - 8.0,
+                    k as f32 * 0.1 - 1.8,
+                    0.0,
+                ]);
+                // A ramp rising away from the sensor: with the ground band removed it is what pins
+                // pitch and height.
+                let x = 4.0 + j as f32 * 0.25;
+                pts.push([
+                    x,
+                    k as f32 * 0.15 - 4.0,
+                    -1.8 + 0.15 * x + 0.01 * rnd(),
+                    0.0,
+                ]);
             }
         }
         pts
@@ -433,13 +571,24 @@ mod tests {
         ndt.set_target(&target);
         let r = ndt.align(&source, &Pose::identity()).expect("registration");
         let err = r.transform * motion.inverse();
-        assert!(err.translation.vector.norm() < 0.05, "translation error {:?}", err.translation);
-        assert!(err.rotation.angle() < 0.2f64.to_radians(), "rotation error {}", err.rotation.angle());
+        assert!(
+            err.translation.vector.norm() < 0.05,
+            "translation error {:?}",
+            err.translation
+        );
+        assert!(
+            err.rotation.angle() < 0.2f64.to_radians(),
+            "rotation error {:?}",
+            err.rotation.scaled_axis()
+        );
     }
 
     #[test]
     fn no_target_is_an_error() {
         let mut ndt = Ndt::new(NdtConfig::default());
-        assert_eq!(ndt.align(&scene(), &Pose::identity()).err(), Some(NdtError::NoTarget));
+        assert_eq!(
+            ndt.align(&scene(), &Pose::identity()).err(),
+            Some(NdtError::NoTarget)
+        );
     }
 }

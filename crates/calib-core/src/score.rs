@@ -60,14 +60,61 @@ impl WindowFrame {
     pub fn score(&self, proj: &Projection, stage: Stage, alpha: f32) -> f32 {
         let map = self.map(stage);
         let (nh, nv) = (self.horizontal.len(), self.vertical.len());
-        let mh = if nh > 0 { sum_cloud(map, &self.horizontal, proj) / nh as f32 } else { 0.0 };
-        let mv = if nv > 0 { sum_cloud(map, &self.vertical, proj) / nv as f32 } else { 0.0 };
+        let mh = if nh > 0 {
+            sum_cloud(map, &self.horizontal, proj) / nh as f32
+        } else {
+            0.0
+        };
+        let mv = if nv > 0 {
+            sum_cloud(map, &self.vertical, proj) / nv as f32
+        } else {
+            0.0
+        };
         match (nh > 0, nv > 0) {
             (true, true) => alpha * mh + (1.0 - alpha) * mv,
             (true, false) => mh,
             (false, true) => mv,
             (false, false) => 0.0,
         }
+    }
+
+    /// Paired comparison of two extrinsics on this frame: the score difference `S_f(new) − S_f(old)`
+    /// and its standard error from the per-point differences (the same α weighting), so a gate can ask
+    /// for an improvement the frame's own noise cannot explain.
+    pub fn paired_gain(
+        &self,
+        new: &Projection,
+        old: &Projection,
+        stage: Stage,
+        alpha: f32,
+    ) -> (f64, f64) {
+        let map = self.map(stage);
+        let (nh, nv) = (self.horizontal.len(), self.vertical.len());
+        let (wh, wv) = match (nh > 0, nv > 0) {
+            (true, true) => (alpha as f64 / nh as f64, (1.0 - alpha) as f64 / nv as f64),
+            (true, false) => (1.0 / nh as f64, 0.0),
+            (false, true) => (0.0, 1.0 / nv as f64),
+            (false, false) => return (0.0, 0.0),
+        };
+        let (mut gain, mut var) = (0.0f64, 0.0f64);
+        for (cloud, w) in [(&self.horizontal, wh), (&self.vertical, wv)] {
+            let (mut s, mut s2) = (0.0f64, 0.0f64);
+            let n = cloud.len();
+            for i in 0..n {
+                let p = [cloud.x[i], cloud.y[i], cloud.z[i]];
+                let d = (sample_point(map, new, p) - sample_point(map, old, p)) as f64;
+                s += d;
+                s2 += d * d;
+            }
+            if n > 1 {
+                let mean = s / n as f64;
+                let point_var = (s2 / n as f64 - mean * mean).max(0.0);
+                // Weighted sum of n differences: variance n·w²·σ².
+                var += n as f64 * w * w * point_var;
+            }
+            gain += w * s;
+        }
+        (gain, var.sqrt())
     }
 
     /// Share of the frame's points that project within the "grey area" of `map` (value at least
@@ -96,8 +143,27 @@ fn for_each_projection(cloud: &PointsSoA, proj: &Projection, mut f: impl FnMut(f
         // Behind or at the camera: no score (and no division blow-up).
         if w > 0.1 {
             let inv = 1.0 / w;
-            f((m[0] * x + m[1] * y + m[2] * z + m[3]) * inv, (m[4] * x + m[5] * y + m[6] * z + m[7]) * inv);
+            f(
+                (m[0] * x + m[1] * y + m[2] * z + m[3]) * inv,
+                (m[4] * x + m[5] * y + m[6] * z + m[7]) * inv,
+            );
         }
+    }
+}
+
+/// The map value under one point's projection (0 behind the camera).
+#[inline]
+fn sample_point(map: &ScoreMap, proj: &Projection, p: [f32; 3]) -> f32 {
+    let m = &proj.m;
+    let w = m[8] * p[0] + m[9] * p[1] + m[10] * p[2] + m[11];
+    if w > 0.1 {
+        let inv = 1.0 / w;
+        map.sample(
+            (m[0] * p[0] + m[1] * p[1] + m[2] * p[2] + m[3]) * inv,
+            (m[4] * p[0] + m[5] * p[1] + m[6] * p[2] + m[7]) * inv,
+        )
+    } else {
+        0.0
     }
 }
 
@@ -115,7 +181,14 @@ mod tests {
     use crate::geometry::{Intrinsics, Pose};
 
     fn frame_with_line() -> (WindowFrame, Intrinsics) {
-        let k = Intrinsics { fx: 500.0, fy: 500.0, cx: 50.0, cy: 50.0, width: 100, height: 100 };
+        let k = Intrinsics {
+            fx: 500.0,
+            fy: 500.0,
+            cx: 50.0,
+            cy: 50.0,
+            width: 100,
+            height: 100,
+        };
         let mut f = WindowFrame::new(100, 100, 64);
         // A vertical image line at u = 50 on both maps.
         for y in 0..100 {
@@ -141,10 +214,16 @@ mod tests {
         assert!(s < at && s > 0.0);
         // Moving every point behind the camera must not raise the score.
         let behind = Pose::translation(0.0, 0.0, -20.0);
-        assert_eq!(f.score(&Projection::new(&k, &behind), Stage::Fine, 0.65), 0.0);
+        assert_eq!(
+            f.score(&Projection::new(&k, &behind), Stage::Fine, 0.65),
+            0.0
+        );
         // Far outside the image: zero as well.
         let out = Pose::translation(50.0, 0.0, 0.0);
-        assert_eq!(f.score(&Projection::new(&k, &out), Stage::Coarse, 0.65), 0.0);
+        assert_eq!(
+            f.score(&Projection::new(&k, &out), Stage::Coarse, 0.65),
+            0.0
+        );
     }
 
     #[test]

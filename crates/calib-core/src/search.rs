@@ -19,10 +19,16 @@ pub struct Steps {
 
 impl Steps {
     pub fn deg_m(rot_deg: f64, trans_m: f64) -> Self {
-        Steps { rot: rot_deg.to_radians(), trans: trans_m }
+        Steps {
+            rot: rot_deg.to_radians(),
+            trans: trans_m,
+        }
     }
     fn scaled(&self, f: f64) -> Self {
-        Steps { rot: self.rot * f, trans: self.trans * f }
+        Steps {
+            rot: self.rot * f,
+            trans: self.trans * f,
+        }
     }
     fn delta(&self, o: &[i8; 6]) -> Delta {
         Delta::new(
@@ -43,12 +49,20 @@ pub struct Bounds {
     pub reference: Pose,
     pub max_rot: f64,
     pub max_trans: f64,
+    /// Where this update started and how far (per rotation axis) one update may move from it.
+    pub start: Pose,
+    pub max_update_rot: f64,
 }
 
 impl Bounds {
     pub fn contains(&self, t: &Pose) -> bool {
         let d = pose_delta(&(t * self.reference.inverse()));
-        d.fixed_rows::<3>(0).norm() <= self.max_rot && d.fixed_rows::<3>(3).norm() <= self.max_trans
+        let u = pose_delta(&(t * self.start.inverse()));
+        d.fixed_rows::<3>(0).norm() <= self.max_rot
+            && d.fixed_rows::<3>(3).norm() <= self.max_trans
+            && u.fixed_rows::<3>(0)
+                .iter()
+                .all(|r| r.abs() <= self.max_update_rot)
     }
 }
 
@@ -71,6 +85,8 @@ pub struct Searcher {
     fit_inv: SMatrix<f64, 28, 28>,
     fit_rhs: SVector<f64, 28>,
     features: Vec<[f64; 28]>,
+    /// Move to the best neighbour instead of the first better one.
+    pub steepest: bool,
 }
 
 /// Candidates evaluated together: the first better one within a block wins, in the fixed order.
@@ -116,13 +132,23 @@ impl Searcher {
             fit_inv,
             fit_rhs: SVector::zeros(),
             features,
+            steepest: false,
         }
     }
 
     /// Window score of one pose.
-    pub fn window_score(frames: &[&WindowFrame], k: &Intrinsics, t: &Pose, stage: Stage, alpha: f32) -> f64 {
+    pub fn window_score(
+        frames: &[&WindowFrame],
+        k: &Intrinsics,
+        t: &Pose,
+        stage: Stage,
+        alpha: f32,
+    ) -> f64 {
         let p = Projection::new(k, t);
-        frames.iter().map(|f| f.score(&p, stage, alpha) as f64).sum()
+        frames
+            .iter()
+            .map(|f| f.score(&p, stage, alpha) as f64)
+            .sum()
     }
 
     /// Scores of neighbours `range` of `center` into `self.scores[range]` (out-of-bounds ones get −∞).
@@ -143,13 +169,21 @@ impl Searcher {
             *p = perturb(center, &steps.delta(o));
         }
         let poses = &self.poses[range.clone()];
-        self.scores[range].par_iter_mut().zip(poses.par_iter()).for_each(|(s, p)| {
-            *s = if bounds.is_none_or(|b| b.contains(p)) {
-                Self::window_score(frames, k, p, stage, alpha)
-            } else {
-                f64::NEG_INFINITY
-            };
-        });
+        // A zero translation step freezes translation: those neighbours duplicate rotation-only ones.
+        let frozen = steps.trans == 0.0;
+        self.scores[range]
+            .par_iter_mut()
+            .zip(poses.par_iter())
+            .zip(offsets.par_iter())
+            .for_each(|((s, p), o)| {
+                *s = if frozen && o[3..].iter().any(|&v| v != 0) {
+                    f64::NAN
+                } else if bounds.is_none_or(|b| b.contains(p)) {
+                    Self::window_score(frames, k, p, stage, alpha)
+                } else {
+                    f64::NEG_INFINITY
+                };
+            });
     }
 
     /// Hill-climb from `start`: scan the neighbours in order, jump to the first better one and restart
@@ -182,11 +216,29 @@ impl Searcher {
             while moved {
                 moved = false;
                 let mut b = 0;
+                let block = if self.steepest { NEIGHBOURS } else { BLOCK };
                 while b < NEIGHBOURS {
-                    let end = (b + BLOCK).min(NEIGHBOURS);
-                    self.evaluate(frames, k, &center, steps, b..end, stage, alpha, Some(bounds));
+                    let end = (b + block).min(NEIGHBOURS);
+                    self.evaluate(
+                        frames,
+                        k,
+                        &center,
+                        steps,
+                        b..end,
+                        stage,
+                        alpha,
+                        Some(bounds),
+                    );
                     evaluations += end - b;
-                    if let Some(i) = (b..end).find(|&i| self.scores[i] > best + eps) {
+                    // NaN (frozen) never compares greater.
+                    let pick = if self.steepest {
+                        (b..end)
+                            .filter(|&i| self.scores[i] > best + eps)
+                            .max_by(|&i, &j| self.scores[i].total_cmp(&self.scores[j]))
+                    } else {
+                        (b..end).find(|&i| self.scores[i] > best + eps)
+                    };
+                    if let Some(i) = pick {
                         center = self.poses[i];
                         best = self.scores[i];
                         moves += 1;
@@ -203,9 +255,19 @@ impl Searcher {
             if steps.rot <= min_steps.rot * 1.0001 && steps.trans <= min_steps.trans * 1.0001 {
                 break;
             }
-            steps = Steps { rot: (steps.rot * 0.5).max(min_steps.rot), trans: (steps.trans * 0.5).max(min_steps.trans) };
+            steps = Steps {
+                rot: (steps.rot * 0.5).max(min_steps.rot),
+                trans: (steps.trans * 0.5).max(min_steps.trans),
+            };
         }
-        SearchOutcome { pose: center, score: best, start_score, moves, evaluations, hit_iteration_cap: capped }
+        SearchOutcome {
+            pose: center,
+            score: best,
+            start_score,
+            moves,
+            evaluations,
+            hit_iteration_cap: capped,
+        }
     }
 
     /// Levinson & Thrun's F_c: the share of the 728 neighbours at `steps` that score lower than
@@ -222,13 +284,29 @@ impl Searcher {
     ) -> Neighbourhood {
         let c = Self::window_score(frames, k, center, stage, alpha);
         self.evaluate(frames, k, center, steps, 0..NEIGHBOURS, stage, alpha, None);
+        let evaluated = self.scores.iter().filter(|s| !s.is_nan()).count().max(1);
         let lower = self.scores.iter().filter(|&&s| s < c).count();
-        let best = self.scores.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let best = self
+            .scores
+            .iter()
+            .cloned()
+            .filter(|s| !s.is_nan())
+            .fold(f64::NEG_INFINITY, f64::max);
         let best_index = self.scores.iter().position(|&s| s == best).unwrap_or(0);
-        let covariance = self.fit(c, steps);
+        // Frozen (not evaluated) neighbours enter the fit as flat: no curvature, maximal variance.
+        for s in self.scores.iter_mut().filter(|s| s.is_nan()) {
+            *s = c;
+        }
+        let covariance = self.fit(
+            c,
+            Steps {
+                trans: if steps.trans == 0.0 { 1.0 } else { steps.trans },
+                ..steps
+            },
+        );
         Neighbourhood {
             center_score: c,
-            fraction_lower: lower as f64 / NEIGHBOURS as f64,
+            fraction_lower: lower as f64 / evaluated as f64,
             best_neighbour_score: best,
             best_neighbour: perturb(center, &steps.delta(&self.offsets[best_index])),
             covariance,
@@ -268,8 +346,17 @@ impl Searcher {
             let pred: f64 = f.iter().zip(coef.iter()).map(|(a, b)| a * b).sum();
             ss += (pred - s).powi(2);
         }
-        let sigma = (ss / (729.0 - 28.0)).sqrt().max(1e-6 * center_score.abs().max(1e-3));
-        let scale = Vector6::new(steps.rot, steps.rot, steps.rot, steps.trans, steps.trans, steps.trans);
+        let sigma = (ss / (729.0 - 28.0))
+            .sqrt()
+            .max(1e-6 * center_score.abs().max(1e-3));
+        let scale = Vector6::new(
+            steps.rot,
+            steps.rot,
+            steps.rot,
+            steps.trans,
+            steps.trans,
+            steps.trans,
+        );
         // Physical Hessian: H_phys = S⁻¹ H S⁻¹.
         let mut hp = h;
         for i in 0..6 {
@@ -284,8 +371,16 @@ impl Searcher {
         let mut cov = Matrix6::zeros();
         for (i, &lam) in eig.eigenvalues.iter().enumerate() {
             let v = eig.eigenvectors.column(i);
-            let cap: f64 = v.iter().zip(max_std.iter()).map(|(a, m)| (a * m).powi(2)).sum();
-            let var = if lam > 0.0 { (2.0 * sigma / lam).min(cap) } else { cap };
+            let cap: f64 = v
+                .iter()
+                .zip(max_std.iter())
+                .map(|(a, m)| (a * m).powi(2))
+                .sum();
+            let var = if lam > 0.0 {
+                (2.0 * sigma / lam).min(cap)
+            } else {
+                cap
+            };
             cov += v * v.transpose() * var;
         }
         cov

@@ -44,32 +44,60 @@ impl Drift {
     }
 
     pub fn parse(path: &Path, text: &str) -> Result<Self, ReadError> {
-        let raw: DriftJson = serde_json::from_str(text).map_err(|e| ReadError::at_line(path, e.line(), e.to_string()))?;
+        let raw: DriftJson = serde_json::from_str(text)
+            .map_err(|e| ReadError::at_line(path, e.line(), e.to_string()))?;
         let mut events = Vec::with_capacity(raw.events.len());
         for (i, ev) in raw.events.iter().enumerate() {
             let arr: [f64; 16] = ev.d.as_slice().try_into().map_err(|_| {
-                ReadError::format(path, format!("event {i} (frame {}): D has {} numbers, expected 16", ev.frame, ev.d.len()))
+                ReadError::format(
+                    path,
+                    format!(
+                        "event {i} (frame {}): D has {} numbers, expected 16",
+                        ev.frame,
+                        ev.d.len()
+                    ),
+                )
             })?;
             let pose = pose_from_row_major(&arr).ok_or_else(|| {
-                ReadError::format(path, format!("event {i} (frame {}): D is not a finite rigid transform", ev.frame))
+                ReadError::format(
+                    path,
+                    format!(
+                        "event {i} (frame {}): D is not a finite rigid transform",
+                        ev.frame
+                    ),
+                )
             })?;
             events.push((ev.frame, pose));
         }
         events.sort_by_key(|e| e.0);
         if let Some(w) = events.windows(2).find(|w| w[0].0 == w[1].0) {
-            return Err(ReadError::format(path, format!("two events at frame {}", w[0].0)));
+            return Err(ReadError::format(
+                path,
+                format!("two events at frame {}", w[0].0),
+            ));
         }
         Ok(Drift { events })
     }
 
     /// `D` in force at `frame` (identity before the first event).
     pub fn at(&self, frame: u64) -> Pose {
-        self.events.iter().rev().find(|e| e.0 <= frame).map_or(Pose::identity(), |e| e.1)
+        self.events
+            .iter()
+            .rev()
+            .find(|e| e.0 <= frame)
+            .map_or(Pose::identity(), |e| e.1)
     }
 
     pub fn to_json(&self) -> String {
         let raw = DriftJson {
-            events: self.events.iter().map(|(f, d)| EventJson { frame: *f, d: pose_to_row_major(d).to_vec() }).collect(),
+            events: self
+                .events
+                .iter()
+                .map(|(f, d)| EventJson {
+                    frame: *f,
+                    d: pose_to_row_major(d).to_vec(),
+                })
+                .collect(),
         };
         serde_json::to_string_pretty(&raw).unwrap_or_default()
     }
@@ -77,7 +105,14 @@ impl Drift {
     /// The paper's protocol: at frame 0, `rot_deg` about each camera axis with random signs plus a
     /// translation of `trans_m` in a random direction; then every `every` frames another `step_deg`
     /// about each axis with fresh random signs, accumulating, up to frame `frames`.
-    pub fn paper_protocol(seed: u64, frames: u64, rot_deg: f64, trans_m: f64, step_deg: f64, every: u64) -> Self {
+    pub fn paper_protocol(
+        seed: u64,
+        frames: u64,
+        rot_deg: f64,
+        trans_m: f64,
+        step_deg: f64,
+        every: u64,
+    ) -> Self {
         let mut rng = SplitMix(seed);
         let mut sign = || if rng.next() & 1 == 0 { 1.0 } else { -1.0 };
         let r = rot_deg.to_radians();
@@ -93,7 +128,14 @@ impl Drift {
         while every > 0 && f < frames {
             let s = step_deg.to_radians();
             let mut sign = || if rng.next() & 1 == 0 { 1.0 } else { -1.0 };
-            let step = delta_pose(&Delta::new(sign() * s, sign() * s, sign() * s, 0.0, 0.0, 0.0));
+            let step = delta_pose(&Delta::new(
+                sign() * s,
+                sign() * s,
+                sign() * s,
+                0.0,
+                0.0,
+                0.0,
+            ));
             d = step * d;
             events.push((f, d));
             f += every;
@@ -150,7 +192,8 @@ mod tests {
         assert_eq!(d.events.len(), 4);
         let back = Drift::parse(Path::new("d.json"), &d.to_json()).expect("roundtrip");
         assert_eq!(back.events.len(), 4);
-        let close = |a: &Pose, b: &Pose| (a.to_homogeneous() - b.to_homogeneous()).abs().max() < 1e-9;
+        let close =
+            |a: &Pose, b: &Pose| (a.to_homogeneous() - b.to_homogeneous()).abs().max() < 1e-9;
         assert!(close(&back.at(15), &d.events[1].1));
         assert!(close(&back.at(0), &d.events[0].1));
         assert!(close(&back.at(39), &d.events[3].1));
@@ -159,12 +202,24 @@ mod tests {
     #[test]
     fn errors_name_file_and_problem() {
         let p = Path::new("drift.json");
-        let e = Drift::parse(p, "{\"events\": [{\"frame\": 0, \"D\": [1,2]}]}").unwrap_err().to_string();
+        let e = Drift::parse(p, "{\"events\": [{\"frame\": 0, \"D\": [1,2]}]}")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("drift.json") && e.contains("2 numbers"), "{e}");
-        let e = Drift::parse(p, "{\"events\": [\n{\"frame\": 0, \"D\": [1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0]\n").unwrap_err().to_string();
+        let e = Drift::parse(
+            p,
+            "{\"events\": [\n{\"frame\": 0, \"D\": [1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0]\n",
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("line"), "{e}");
         let scaled = "{\"events\": [{\"frame\": 0, \"D\": [2,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1]}]}";
-        assert!(Drift::parse(p, scaled).unwrap_err().to_string().contains("rigid"));
+        assert!(
+            Drift::parse(p, scaled)
+                .unwrap_err()
+                .to_string()
+                .contains("rigid")
+        );
     }
 
     #[test]

@@ -6,20 +6,38 @@ use std::path::{Path, PathBuf};
 #[derive(Debug)]
 pub enum ReadError {
     /// The file could not be read at all.
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     /// The file was read but its content is wrong.
-    Format { path: PathBuf, line: Option<usize>, problem: String },
+    Format {
+        path: PathBuf,
+        line: Option<usize>,
+        problem: String,
+    },
 }
 
 impl ReadError {
     pub fn io(path: &Path, source: std::io::Error) -> Self {
-        ReadError::Io { path: path.to_path_buf(), source }
+        ReadError::Io {
+            path: path.to_path_buf(),
+            source,
+        }
     }
     pub fn format(path: &Path, problem: String) -> Self {
-        ReadError::Format { path: path.to_path_buf(), line: None, problem }
+        ReadError::Format {
+            path: path.to_path_buf(),
+            line: None,
+            problem,
+        }
     }
     pub fn at_line(path: &Path, line: usize, problem: String) -> Self {
-        ReadError::Format { path: path.to_path_buf(), line: Some(line), problem }
+        ReadError::Format {
+            path: path.to_path_buf(),
+            line: Some(line),
+            problem,
+        }
     }
     pub fn path(&self) -> &Path {
         match self {
@@ -32,8 +50,16 @@ impl std::fmt::Display for ReadError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             ReadError::Io { path, source } => write!(f, "{}: {source}", path.display()),
-            ReadError::Format { path, line: Some(l), problem } => write!(f, "{}, line {l}: {problem}", path.display()),
-            ReadError::Format { path, line: None, problem } => write!(f, "{}: {problem}", path.display()),
+            ReadError::Format {
+                path,
+                line: Some(l),
+                problem,
+            } => write!(f, "{}, line {l}: {problem}", path.display()),
+            ReadError::Format {
+                path,
+                line: None,
+                problem,
+            } => write!(f, "{}: {problem}", path.display()),
         }
     }
 }

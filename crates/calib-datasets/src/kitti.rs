@@ -48,7 +48,10 @@ pub fn parse_velodyne_bin(bytes: &[u8]) -> Result<Vec<[f32; 4]>, String> {
         return Err("empty scan (0 bytes)".into());
     }
     if bytes.len() % 16 != 0 {
-        return Err(format!("size {} bytes is not a multiple of 16 (4 little-endian f32 per point)", bytes.len()));
+        return Err(format!(
+            "size {} bytes is not a multiple of 16 (4 little-endian f32 per point)",
+            bytes.len()
+        ));
     }
     let mut pts = Vec::with_capacity(bytes.len() / 16);
     for (i, c) in bytes.chunks_exact(16).enumerate() {
@@ -69,14 +72,25 @@ pub fn read_png(path: &Path) -> Result<Image, ReadError> {
 }
 
 pub fn decode_png(bytes: &[u8]) -> Result<Image, String> {
-    let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Png).map_err(|e| format!("not a valid PNG: {e}"))?;
+    let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
+        .map_err(|e| format!("not a valid PNG: {e}"))?;
     let (width, height) = (img.width(), img.height());
     if width == 0 || height == 0 {
         return Err("image has zero size".into());
     }
     Ok(match img {
-        image::DynamicImage::ImageLuma8(g) => Image { width, height, format: calib_core::PixelFormat::Gray8, data: g.into_raw() },
-        other => Image { width, height, format: calib_core::PixelFormat::Rgb8, data: other.to_rgb8().into_raw() },
+        image::DynamicImage::ImageLuma8(g) => Image {
+            width,
+            height,
+            format: calib_core::PixelFormat::Gray8,
+            data: g.into_raw(),
+        },
+        other => Image {
+            width,
+            height,
+            format: calib_core::PixelFormat::Rgb8,
+            data: other.to_rgb8().into_raw(),
+        },
     })
 }
 
@@ -103,31 +117,45 @@ impl CalibFile {
                 continue;
             }
             let Some((key, rest)) = line.split_once(':') else {
-                return Err(ReadError::at_line(path, line_no, format!("expected `key: values`, got {line:?}")));
+                return Err(ReadError::at_line(
+                    path,
+                    line_no,
+                    format!("expected `key: values`, got {line:?}"),
+                ));
             };
             let key = key.trim().to_string();
             // Keys whose values are not numbers (calib_time) are not needed; keep them empty.
-            let nums: Result<Vec<f64>, _> = rest.split_whitespace().map(str::parse::<f64>).collect();
+            let nums: Result<Vec<f64>, _> =
+                rest.split_whitespace().map(str::parse::<f64>).collect();
             let nums = match nums {
                 Ok(n) => n,
                 Err(_) if key.contains("time") => Vec::new(),
                 Err(e) => return Err(ReadError::at_line(path, line_no, format!("key {key}: {e}"))),
             };
             if nums.iter().any(|v| !v.is_finite()) {
-                return Err(ReadError::at_line(path, line_no, format!("key {key} has a non-finite value")));
+                return Err(ReadError::at_line(
+                    path,
+                    line_no,
+                    format!("key {key} has a non-finite value"),
+                ));
             }
             values.insert(key, (line_no, nums));
         }
-        Ok(CalibFile { path: path.to_path_buf(), values })
+        Ok(CalibFile {
+            path: path.to_path_buf(),
+            values,
+        })
     }
 
     /// The numbers of `key`, which must have exactly `n` of them.
     pub fn get(&self, key: &str, n: usize) -> Result<&[f64], ReadError> {
         match self.values.get(key) {
             None => Err(ReadError::format(&self.path, format!("missing key {key}"))),
-            Some((line, v)) if v.len() != n => {
-                Err(ReadError::at_line(&self.path, *line, format!("key {key} has {} numbers, expected {n}", v.len())))
-            }
+            Some((line, v)) if v.len() != n => Err(ReadError::at_line(
+                &self.path,
+                *line,
+                format!("key {key} has {} numbers, expected {n}", v.len()),
+            )),
             Some((_, v)) => Ok(v),
         }
     }
@@ -146,38 +174,67 @@ pub struct Calibration {
 
 /// Compose `T_cam_lidar` from a 3×4 rectified projection, the 3×3 rectifying rotation and the 3×4
 /// LiDAR→camera transform; `source` names the file for errors.
-fn compose(p: &[f64], r_rect: &[f64], velo: &Matrix4<f64>, size: (u32, u32), source: &Path) -> Result<Calibration, ReadError> {
+fn compose(
+    p: &[f64],
+    r_rect: &[f64],
+    velo: &Matrix4<f64>,
+    size: (u32, u32),
+    source: &Path,
+) -> Result<Calibration, ReadError> {
     let k = Matrix3::new(p[0], p[1], p[2], p[4], p[5], p[6], p[8], p[9], p[10]);
     let p4 = Vector3::new(p[3], p[7], p[11]);
     let Some(kinv) = k.try_inverse() else {
-        return Err(ReadError::format(source, "projection matrix has a singular K".into()));
+        return Err(ReadError::format(
+            source,
+            "projection matrix has a singular K".into(),
+        ));
     };
     let mut shift = Matrix4::identity();
     shift.fixed_view_mut::<3, 1>(0, 3).copy_from(&(kinv * p4));
     let mut rr = Matrix4::identity();
-    rr.fixed_view_mut::<3, 3>(0, 0).copy_from(&Matrix3::from_row_slice(r_rect));
+    rr.fixed_view_mut::<3, 3>(0, 0)
+        .copy_from(&Matrix3::from_row_slice(r_rect));
     let t = shift * rr * velo;
     let Some(pose) = pose_from_matrix(&t) else {
-        return Err(ReadError::format(source, "the LiDAR→camera transform is not rigid".into()));
+        return Err(ReadError::format(
+            source,
+            "the LiDAR→camera transform is not rigid".into(),
+        ));
     };
     if p[0] <= 0.0 || p[5] <= 0.0 {
-        return Err(ReadError::format(source, "focal lengths must be positive".into()));
+        return Err(ReadError::format(
+            source,
+            "focal lengths must be positive".into(),
+        ));
     }
     Ok(Calibration {
-        intrinsics: Intrinsics { fx: p[0], fy: p[5], cx: p[2], cy: p[6], width: size.0, height: size.1 },
+        intrinsics: Intrinsics {
+            fx: p[0],
+            fy: p[5],
+            cx: p[2],
+            cy: p[6],
+            width: size.0,
+            height: size.1,
+        },
         t_cam_lidar: pose,
     })
 }
 
 fn rt_to_matrix(r: &[f64], t: &[f64]) -> Matrix4<f64> {
     let mut m = Matrix4::identity();
-    m.fixed_view_mut::<3, 3>(0, 0).copy_from(&Matrix3::from_row_slice(r));
-    m.fixed_view_mut::<3, 1>(0, 3).copy_from(&Vector3::new(t[0], t[1], t[2]));
+    m.fixed_view_mut::<3, 3>(0, 0)
+        .copy_from(&Matrix3::from_row_slice(r));
+    m.fixed_view_mut::<3, 1>(0, 3)
+        .copy_from(&Vector3::new(t[0], t[1], t[2]));
     m
 }
 
 /// Raw-drive calibration of camera 2 from the two calibration files.
-pub fn raw_calibration(cam_to_cam: &Path, velo_to_cam: &Path, size: (u32, u32)) -> Result<Calibration, ReadError> {
+pub fn raw_calibration(
+    cam_to_cam: &Path,
+    velo_to_cam: &Path,
+    size: (u32, u32),
+) -> Result<Calibration, ReadError> {
     let c = CalibFile::read(cam_to_cam)?;
     let v = CalibFile::read(velo_to_cam)?;
     let p = c.get("P_rect_02", 12)?;
@@ -234,7 +291,9 @@ impl RawDrive {
         let stamps = read_timestamps(&root.join("velodyne_points").join("timestamps.txt"))?;
         let mut frames = Vec::new();
         for (i, (stem, image)) in images.iter().enumerate() {
-            let Some(scan) = scans.get(stem) else { continue };
+            let Some(scan) = scans.get(stem) else {
+                continue;
+            };
             let index: usize = stem.parse().unwrap_or(i);
             let stamp_s = match &stamps {
                 Some(s) => match s.get(index) {
@@ -248,17 +307,29 @@ impl RawDrive {
                 },
                 None => index as f64 * 0.1,
             };
-            frames.push(FrameFiles { stem: stem.clone(), image: image.clone(), scan: scan.clone(), stamp_s });
+            frames.push(FrameFiles {
+                stem: stem.clone(),
+                image: image.clone(),
+                scan: scan.clone(),
+                stamp_s,
+            });
         }
         if frames.is_empty() {
-            return Err(ReadError::format(&root, "no frame has both image_02/data/<n>.png and velodyne_points/data/<n>.bin".into()));
+            return Err(ReadError::format(
+                &root,
+                "no frame has both image_02/data/<n>.png and velodyne_points/data/<n>.bin".into(),
+            ));
         }
         let cam = find_upwards(&root, "calib_cam_to_cam.txt")?;
         let velo = find_upwards(&root, "calib_velo_to_cam.txt")?;
         // The image size comes from the first image header (cheap: decode of one frame).
         let first = read_png(&frames[0].image)?;
         let calibration = raw_calibration(&cam, &velo, (first.width, first.height))?;
-        Ok(RawDrive { root, frames, calibration })
+        Ok(RawDrive {
+            root,
+            frames,
+            calibration,
+        })
     }
 }
 
@@ -272,7 +343,9 @@ fn find_drive_root(dir: &Path) -> Result<PathBuf, ReadError> {
     let mut found = Vec::new();
     let mut stack = vec![(dir.to_path_buf(), 0)];
     while let Some((d, depth)) = stack.pop() {
-        let Ok(rd) = std::fs::read_dir(&d) else { continue };
+        let Ok(rd) = std::fs::read_dir(&d) else {
+            continue;
+        };
         for e in rd.flatten() {
             let p = e.path();
             if p.is_dir() {
@@ -286,8 +359,14 @@ fn find_drive_root(dir: &Path) -> Result<PathBuf, ReadError> {
     }
     match found.len() {
         1 => Ok(found.remove(0)),
-        0 => Err(ReadError::format(dir, "no KITTI raw drive here (no folder with image_02/ and velodyne_points/)".into())),
-        n => Err(ReadError::format(dir, format!("{n} drives found; point at one of them"))),
+        0 => Err(ReadError::format(
+            dir,
+            "no KITTI raw drive here (no folder with image_02/ and velodyne_points/)".into(),
+        )),
+        n => Err(ReadError::format(
+            dir,
+            format!("{n} drives found; point at one of them"),
+        )),
     }
 }
 
@@ -299,10 +378,16 @@ fn find_upwards(dir: &Path, name: &str) -> Result<PathBuf, ReadError> {
             return Ok(p);
         }
     }
-    Err(ReadError::format(dir, format!("{name} not found in this folder or its parent")))
+    Err(ReadError::format(
+        dir,
+        format!("{name} not found in this folder or its parent"),
+    ))
 }
 
-fn list_stems(dir: &Path, ext: &str) -> Result<std::collections::BTreeMap<String, PathBuf>, ReadError> {
+fn list_stems(
+    dir: &Path,
+    ext: &str,
+) -> Result<std::collections::BTreeMap<String, PathBuf>, ReadError> {
     let rd = std::fs::read_dir(dir).map_err(|e| ReadError::io(dir, e))?;
     let mut out = std::collections::BTreeMap::new();
     for e in rd.flatten() {
@@ -328,17 +413,25 @@ fn read_timestamps(path: &Path) -> Result<Option<Vec<f64>>, ReadError> {
         if line.is_empty() {
             continue;
         }
-        let t = parse_stamp(line).ok_or_else(|| ReadError::at_line(path, i + 1, format!("bad timestamp {line:?}")))?;
+        let t = parse_stamp(line)
+            .ok_or_else(|| ReadError::at_line(path, i + 1, format!("bad timestamp {line:?}")))?;
         out.push(t);
     }
     let (d0, s0) = out.first().copied().unwrap_or((0, 0.0));
-    Ok(Some(out.into_iter().map(|(d, s)| (d - d0) as f64 * 86400.0 + (s - s0)).collect()))
+    Ok(Some(
+        out.into_iter()
+            .map(|(d, s)| (d - d0) as f64 * 86400.0 + (s - s0))
+            .collect(),
+    ))
 }
 
 /// `(day number, seconds of day)`: kept apart so nanosecond digits survive in an f64.
 fn parse_stamp(s: &str) -> Option<(i64, f64)> {
     let (date, time) = s.split_once(' ')?;
-    let d: Vec<i64> = date.split('-').map(|x| x.parse().ok()).collect::<Option<_>>()?;
+    let d: Vec<i64> = date
+        .split('-')
+        .map(|x| x.parse().ok())
+        .collect::<Option<_>>()?;
     let mut tp = time.split(':');
     let h: f64 = tp.next()?.parse().ok()?;
     let m: f64 = tp.next()?.parse().ok()?;
@@ -361,19 +454,33 @@ pub struct ObjectFolder {
 impl ObjectFolder {
     pub fn open(dir: &Path) -> Result<Self, ReadError> {
         let images = list_stems(&dir.join("image_2"), "png")?;
-        let velo_dir = if dir.join("velodyne").is_dir() { dir.join("velodyne") } else { dir.join("velodyne_reduced") };
+        let velo_dir = if dir.join("velodyne").is_dir() {
+            dir.join("velodyne")
+        } else {
+            dir.join("velodyne_reduced")
+        };
         let scans = list_stems(&velo_dir, "bin")?;
         let mut frames = Vec::new();
         for (i, (stem, image)) in images.iter().enumerate() {
-            let Some(scan) = scans.get(stem) else { continue };
+            let Some(scan) = scans.get(stem) else {
+                continue;
+            };
             let calib = dir.join("calib").join(format!("{stem}.txt"));
             frames.push((
-                FrameFiles { stem: stem.clone(), image: image.clone(), scan: scan.clone(), stamp_s: i as f64 * 0.1 },
+                FrameFiles {
+                    stem: stem.clone(),
+                    image: image.clone(),
+                    scan: scan.clone(),
+                    stamp_s: i as f64 * 0.1,
+                },
                 calib,
             ));
         }
         if frames.is_empty() {
-            return Err(ReadError::format(dir, "no frame has both image_2/<id>.png and velodyne/<id>.bin".into()));
+            return Err(ReadError::format(
+                dir,
+                "no frame has both image_2/<id>.png and velodyne/<id>.bin".into(),
+            ));
         }
         Ok(ObjectFolder { frames })
     }
@@ -386,7 +493,11 @@ mod tests {
     #[test]
     fn bin_errors_name_the_problem() {
         assert!(parse_velodyne_bin(&[]).unwrap_err().contains("empty"));
-        assert!(parse_velodyne_bin(&[0u8; 17]).unwrap_err().contains("multiple of 16"));
+        assert!(
+            parse_velodyne_bin(&[0u8; 17])
+                .unwrap_err()
+                .contains("multiple of 16")
+        );
         let mut b = vec![0u8; 32];
         b[16..20].copy_from_slice(&f32::NAN.to_le_bytes());
         assert!(parse_velodyne_bin(&b).unwrap_err().contains("point 1"));
@@ -397,12 +508,25 @@ mod tests {
     fn calib_errors_name_the_line() {
         let p = Path::new("x.txt");
         let e = CalibFile::parse(p, "P2: 1 2 3\nR0_rect 1 2\n").unwrap_err();
-        assert!(e.to_string().contains("x.txt") && e.to_string().contains("line 2"), "{e}");
+        assert!(
+            e.to_string().contains("x.txt") && e.to_string().contains("line 2"),
+            "{e}"
+        );
         let c = CalibFile::parse(p, "P2: 1 2 3\n").expect("parses");
         let e = c.get("P2", 12).unwrap_err().to_string();
         assert!(e.contains("line 1") && e.contains("3 numbers"), "{e}");
-        assert!(c.get("R0_rect", 9).unwrap_err().to_string().contains("missing key R0_rect"));
-        assert!(CalibFile::parse(p, "P2: 1 x 3\n").unwrap_err().to_string().contains("line 1"));
+        assert!(
+            c.get("R0_rect", 9)
+                .unwrap_err()
+                .to_string()
+                .contains("missing key R0_rect")
+        );
+        assert!(
+            CalibFile::parse(p, "P2: 1 x 3\n")
+                .unwrap_err()
+                .to_string()
+                .contains("line 1")
+        );
     }
 
     #[test]

@@ -22,7 +22,10 @@ pub struct Frame {
 #[derive(Clone, Debug)]
 pub enum FrameSource {
     Kitti(RawDrive),
-    Synthetic { world: Box<SyntheticWorld>, frames: usize },
+    Synthetic {
+        world: Box<SyntheticWorld>,
+        frames: usize,
+    },
 }
 
 impl FrameSource {
@@ -31,7 +34,10 @@ impl FrameSource {
     }
 
     pub fn synthetic(seed: u64, frames: usize) -> Self {
-        FrameSource::Synthetic { world: Box::new(SyntheticWorld::new(seed)), frames }
+        FrameSource::Synthetic {
+            world: Box::new(SyntheticWorld::new(seed)),
+            frames,
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -70,15 +76,28 @@ impl FrameSource {
                 if image.width != k.width || image.height != k.height {
                     return Err(ReadError::format(
                         &f.image,
-                        format!("image is {}x{}, the drive's camera is {}x{}", image.width, image.height, k.width, k.height),
+                        format!(
+                            "image is {}x{}, the drive's camera is {}x{}",
+                            image.width, image.height, k.width, k.height
+                        ),
                     ));
                 }
                 let scan = read_velodyne_bin(&f.scan)?;
-                Ok(Frame { source: f.stem.clone(), image, scan, stamp_s: f.stamp_s })
+                Ok(Frame {
+                    source: f.stem.clone(),
+                    image,
+                    scan,
+                    stamp_s: f.stamp_s,
+                })
             }
             FrameSource::Synthetic { world, .. } => {
                 let f = world.frame(j);
-                Ok(Frame { source: format!("synthetic-{j:04}"), image: f.image, scan: f.scan, stamp_s: f.stamp_s })
+                Ok(Frame {
+                    source: format!("synthetic-{j:04}"),
+                    image: f.image,
+                    scan: f.scan,
+                    stamp_s: f.stamp_s,
+                })
             }
         }
     }

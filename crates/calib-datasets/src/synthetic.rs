@@ -6,8 +6,8 @@
 //! World frame: x along the road, y to the left, z up; the ground is z = 0. The LiDAR frame is the world
 //! frame translated to the sensor (no rotation), so scans read like KITTI's (x forward, z up).
 
-use calib_core::geometry::{Delta, Intrinsics, Pose, delta_pose};
 use calib_core::PixelFormat;
+use calib_core::geometry::{Delta, Intrinsics, Pose, delta_pose};
 use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use rayon::prelude::*;
 
@@ -18,14 +18,26 @@ use crate::kitti::Image;
 enum Texture {
     Plain,
     /// Window grid: dark rectangles every `pitch` metres on a facade facing ±y.
-    Windows { pitch_x: f32, pitch_z: f32 },
+    Windows {
+        pitch_x: f32,
+        pitch_z: f32,
+    },
 }
 
 #[derive(Clone, Copy, Debug)]
 enum Shape {
-    Box { min: Vector3<f32>, max: Vector3<f32> },
+    Box {
+        min: Vector3<f32>,
+        max: Vector3<f32>,
+    },
     /// Vertical cylinder.
-    Cylinder { x: f32, y: f32, r: f32, z0: f32, z1: f32 },
+    Cylinder {
+        x: f32,
+        y: f32,
+        r: f32,
+        z0: f32,
+        z1: f32,
+    },
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -81,7 +93,13 @@ impl SyntheticWorld {
                 Shape::Box { min, max } => (min.x, max.x),
                 Shape::Cylinder { x, r, .. } => (x - r, x + r),
             };
-            prims.push(Prim { shape, albedo, texture, x_lo, x_hi });
+            prims.push(Prim {
+                shape,
+                albedo,
+                texture,
+                x_lo,
+                x_hi,
+            });
         };
         let length = 600.0f32;
         for side in [-1.0f32, 1.0] {
@@ -93,12 +111,26 @@ impl SyntheticWorld {
                 let back = front + side * rng.range(8.0, 14.0) as f32;
                 let h = rng.range(5.0, 18.0) as f32;
                 let g = rng.range(0.35, 0.85) as f32;
-                let tint = [g * rng.range(0.8, 1.1) as f32, g * rng.range(0.8, 1.0) as f32, g * rng.range(0.7, 1.0) as f32];
-                let (ylo, yhi) = if side > 0.0 { (front, back) } else { (back, front) };
+                let tint = [
+                    g * rng.range(0.8, 1.1) as f32,
+                    g * rng.range(0.8, 1.0) as f32,
+                    g * rng.range(0.7, 1.0) as f32,
+                ];
+                let (ylo, yhi) = if side > 0.0 {
+                    (front, back)
+                } else {
+                    (back, front)
+                };
                 push(
-                    Shape::Box { min: Vector3::new(x, ylo, 0.0), max: Vector3::new(x + w, yhi, h) },
+                    Shape::Box {
+                        min: Vector3::new(x, ylo, 0.0),
+                        max: Vector3::new(x + w, yhi, h),
+                    },
                     tint,
-                    Texture::Windows { pitch_x: rng.range(2.5, 4.0) as f32, pitch_z: rng.range(2.8, 3.5) as f32 },
+                    Texture::Windows {
+                        pitch_x: rng.range(2.5, 4.0) as f32,
+                        pitch_z: rng.range(2.8, 3.5) as f32,
+                    },
                 );
                 x += w + rng.range(0.0, 7.0) as f32;
             }
@@ -107,21 +139,88 @@ impl SyntheticWorld {
             while x < length {
                 let py = side * (ROAD_HALF + 1.2);
                 let h = rng.range(5.0, 8.0) as f32;
-                push(Shape::Cylinder { x, y: py, r: 0.13, z0: 0.0, z1: h }, [0.3, 0.3, 0.32], Texture::Plain);
+                push(
+                    Shape::Cylinder {
+                        x,
+                        y: py,
+                        r: 0.13,
+                        z0: 0.0,
+                        z1: h,
+                    },
+                    [0.3, 0.3, 0.32],
+                    Texture::Plain,
+                );
                 // The arm over the road, a thin box.
                 let arm_end = py - side * 1.8;
-                let (ylo, yhi) = if side > 0.0 { (arm_end, py) } else { (py, arm_end) };
-                push(Shape::Box { min: Vector3::new(x - 0.08, ylo, h - 0.25), max: Vector3::new(x + 0.08, yhi, h) }, [0.3, 0.3, 0.32], Texture::Plain);
+                let (ylo, yhi) = if side > 0.0 {
+                    (arm_end, py)
+                } else {
+                    (py, arm_end)
+                };
+                push(
+                    Shape::Box {
+                        min: Vector3::new(x - 0.08, ylo, h - 0.25),
+                        max: Vector3::new(x + 0.08, yhi, h),
+                    },
+                    [0.3, 0.3, 0.32],
+                    Texture::Plain,
+                );
                 x += rng.range(14.0, 26.0) as f32;
+            }
+            // Street trees: a trunk and a boxy crown, every 8–15 m; they give the scans structure
+            // along the road, which walls and road surface do not.
+            let mut x = rng.range(0.0, 8.0) as f32;
+            while x < length {
+                let ty = side * (ROAD_HALF + 2.6);
+                let h = rng.range(2.5, 3.5) as f32;
+                push(
+                    Shape::Cylinder {
+                        x,
+                        y: ty,
+                        r: 0.2,
+                        z0: 0.0,
+                        z1: h,
+                    },
+                    [0.35, 0.27, 0.2],
+                    Texture::Plain,
+                );
+                let c = rng.range(1.2, 2.0) as f32;
+                let g = rng.range(0.25, 0.45) as f32;
+                push(
+                    Shape::Box {
+                        min: Vector3::new(x - c, ty - c, h),
+                        max: Vector3::new(x + c, ty + c, h + rng.range(2.0, 3.5) as f32),
+                    },
+                    [g * 0.6, g, g * 0.5],
+                    Texture::Plain,
+                );
+                x += rng.range(8.0, 15.0) as f32;
             }
             // Signs: a thin post and a panel facing the road.
             let mut x = rng.range(5.0, 30.0) as f32;
             while x < length {
                 let py = side * (ROAD_HALF + 0.6);
-                push(Shape::Cylinder { x, y: py, r: 0.05, z0: 0.0, z1: 2.2 }, [0.5, 0.5, 0.5], Texture::Plain);
-                let color = if rng.unit() < 0.5 { [0.9, 0.15, 0.1] } else { [0.1, 0.3, 0.85] };
                 push(
-                    Shape::Box { min: Vector3::new(x - 0.04, py - 0.4, 2.2), max: Vector3::new(x + 0.04, py + 0.4, 2.9) },
+                    Shape::Cylinder {
+                        x,
+                        y: py,
+                        r: 0.05,
+                        z0: 0.0,
+                        z1: 2.2,
+                    },
+                    [0.5, 0.5, 0.5],
+                    Texture::Plain,
+                );
+                let color = if rng.unit() < 0.5 {
+                    [0.9, 0.15, 0.1]
+                } else {
+                    [0.1, 0.3, 0.85]
+                };
+                push(
+                    Shape::Box {
+                        min: Vector3::new(x - 0.04, py - 0.4, 2.2),
+                        max: Vector3::new(x + 0.04, py + 0.4, 2.9),
+                    },
                     color,
                     Texture::Plain,
                 );
@@ -133,10 +232,24 @@ impl SyntheticWorld {
                 if rng.unit() < 0.7 {
                     let cy = side * (ROAD_HALF - 1.1);
                     let l = rng.range(3.8, 4.8) as f32;
-                    let c = [rng.range(0.1, 0.9) as f32, rng.range(0.1, 0.9) as f32, rng.range(0.1, 0.9) as f32];
-                    push(Shape::Box { min: Vector3::new(x, cy - 0.9, 0.3), max: Vector3::new(x + l, cy + 0.9, 1.2) }, c, Texture::Plain);
+                    let c = [
+                        rng.range(0.1, 0.9) as f32,
+                        rng.range(0.1, 0.9) as f32,
+                        rng.range(0.1, 0.9) as f32,
+                    ];
                     push(
-                        Shape::Box { min: Vector3::new(x + 0.9, cy - 0.75, 1.2), max: Vector3::new(x + l - 1.2, cy + 0.75, 1.65) },
+                        Shape::Box {
+                            min: Vector3::new(x, cy - 0.9, 0.3),
+                            max: Vector3::new(x + l, cy + 0.9, 1.2),
+                        },
+                        c,
+                        Texture::Plain,
+                    );
+                    push(
+                        Shape::Box {
+                            min: Vector3::new(x + 0.9, cy - 0.75, 1.2),
+                            max: Vector3::new(x + l - 1.2, cy + 0.75, 1.65),
+                        },
                         [c[0] * 0.5, c[1] * 0.5, c[2] * 0.55],
                         Texture::Plain,
                     );
@@ -146,13 +259,32 @@ impl SyntheticWorld {
         }
         // KITTI-like mounting: LiDAR x forward / z up, camera x right / y down / z forward, slightly
         // rotated so no axis is exactly aligned.
-        let axes = Rotation3::from_matrix_unchecked(nalgebra::Matrix3::new(0.0, -1.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0));
-        let base = Isometry3::from_parts(Translation3::new(0.0, -0.08, -0.27), UnitQuaternion::from_rotation_matrix(&axes));
-        let t_cam_lidar = delta_pose(&Delta::new(0.3f64.to_radians(), -0.4f64.to_radians(), 0.2f64.to_radians(), 0.0, 0.0, 0.0)) * base;
+        let axes = Rotation3::from_matrix_unchecked(nalgebra::Matrix3::new(
+            0.0, -1.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0,
+        ));
+        let base = Isometry3::from_parts(
+            Translation3::new(0.0, -0.08, -0.27),
+            UnitQuaternion::from_rotation_matrix(&axes),
+        );
+        let t_cam_lidar = delta_pose(&Delta::new(
+            0.3f64.to_radians(),
+            -0.4f64.to_radians(),
+            0.2f64.to_radians(),
+            0.0,
+            0.0,
+            0.0,
+        )) * base;
         SyntheticWorld {
             seed,
             prims,
-            intrinsics: Intrinsics { fx: 721.5377, fy: 721.5377, cx: 609.5593, cy: 172.854, width: 1242, height: 375 },
+            intrinsics: Intrinsics {
+                fx: 721.5377,
+                fy: 721.5377,
+                cx: 609.5593,
+                cy: 172.854,
+                width: 1242,
+                height: 375,
+            },
             t_cam_lidar,
             rings: 64,
             columns: 2000,
@@ -172,7 +304,9 @@ impl SyntheticWorld {
     pub fn frame(&self, i: usize) -> SyntheticFrame {
         let origin = self.sensor_position(i);
         let active: Vec<usize> = (0..self.prims.len())
-            .filter(|&k| self.prims[k].x_hi > origin.x - 110.0 && self.prims[k].x_lo < origin.x + 110.0)
+            .filter(|&k| {
+                self.prims[k].x_hi > origin.x - 110.0 && self.prims[k].x_lo < origin.x + 110.0
+            })
             .collect();
         SyntheticFrame {
             scan: self.scan(i, origin, &active),
@@ -186,23 +320,38 @@ impl SyntheticWorld {
         let rings: Vec<Vec<[f32; 4]>> = (0..self.rings)
             .into_par_iter()
             .map(|ring| {
-                let mut rng = SplitMix(self.seed.wrapping_mul(1_000_003) ^ ((i as u64) << 20) ^ ring as u64);
+                let mut rng =
+                    SplitMix(self.seed.wrapping_mul(1_000_003) ^ ((i as u64) << 20) ^ ring as u64);
                 let elev = top + (bottom - top) * ring as f32 / (self.rings as f32 - 1.0);
                 let mut out = Vec::with_capacity(self.columns);
                 for c in 0..self.columns {
                     // Clockwise like a Velodyne: azimuth decreasing in scan order.
-                    let az = std::f32::consts::PI - std::f32::consts::TAU * (c as f32 + 0.5) / self.columns as f32;
-                    let dir = Vector3::new(elev.cos() * az.cos(), elev.cos() * az.sin(), elev.sin());
+                    let az = std::f32::consts::PI
+                        - std::f32::consts::TAU * (c as f32 + 0.5) / self.columns as f32;
+                    let dir =
+                        Vector3::new(elev.cos() * az.cos(), elev.cos() * az.sin(), elev.sin());
                     if rng.unit() < 0.02 {
                         continue;
                     }
-                    let Some(hit) = self.cast(origin, dir, active) else { continue };
+                    // The sweep takes a whole period: the camera fires as the sensor faces forward
+                    // (azimuth 0), and a clockwise sensor reaches azimuth `az` at `-az / ω` from then,
+                    // having moved on with the vehicle. Points are reported in the sensor's frame of
+                    // that moment, as a real spinning LiDAR does.
+                    let dt = -az / (std::f32::consts::TAU * self.rate_hz as f32);
+                    let here = origin + Vector3::new(self.speed_mps as f32 * dt, 0.0, 0.0);
+                    let Some(hit) = self.cast(here, dir, active) else {
+                        continue;
+                    };
                     if hit.t > 120.0 {
                         continue;
                     }
                     let r = hit.t + self.range_noise_m * rng.normal() as f32;
                     let p = dir * r;
-                    let refl = if hit.prim == usize::MAX { 0.2 } else { self.prims[hit.prim].albedo[0] };
+                    let refl = if hit.prim == usize::MAX {
+                        0.2
+                    } else {
+                        self.prims[hit.prim].albedo[0]
+                    };
                     out.push([p.x, p.y, p.z, refl]);
                 }
                 out
@@ -215,14 +364,22 @@ impl SyntheticWorld {
         let k = self.intrinsics;
         let (w, h) = (k.width as usize, k.height as usize);
         let lidar_cam = self.t_cam_lidar.inverse();
-        let rot = lidar_cam.rotation.to_rotation_matrix().matrix().cast::<f32>();
+        let rot = lidar_cam
+            .rotation
+            .to_rotation_matrix()
+            .matrix()
+            .cast::<f32>();
         let cam_origin = origin + lidar_cam.translation.vector.cast::<f32>();
         let sun = Vector3::new(-0.35f32, 0.55, 0.75).normalize();
         let mut data = vec![0u8; w * h * 3];
         data.par_chunks_mut(w * 3).enumerate().for_each(|(v, row)| {
             let mut rng = SplitMix(self.seed ^ ((i as u64) << 32) ^ (v as u64) << 8);
             for u in 0..w {
-                let dc = Vector3::new(((u as f64 - k.cx) / k.fx) as f32, ((v as f64 - k.cy) / k.fy) as f32, 1.0);
+                let dc = Vector3::new(
+                    ((u as f64 - k.cx) / k.fx) as f32,
+                    ((v as f64 - k.cy) / k.fy) as f32,
+                    1.0,
+                );
                 let dir = (rot * dc).normalize();
                 let color = match self.cast(cam_origin, dir, active) {
                     None => {
@@ -248,7 +405,12 @@ impl SyntheticWorld {
                 }
             }
         });
-        Image { width: k.width, height: k.height, format: PixelFormat::Rgb8, data }
+        Image {
+            width: k.width,
+            height: k.height,
+            format: PixelFormat::Rgb8,
+            data,
+        }
     }
 
     fn albedo(&self, prim: usize, p: Vector3<f32>, n: Vector3<f32>) -> [f32; 3] {
@@ -287,12 +449,20 @@ impl SyntheticWorld {
         let mut best: Option<Hit> = None;
         if d.z < -1e-6 {
             let t = -o.z / d.z;
-            best = Some(Hit { t, normal: Vector3::z(), prim: usize::MAX });
+            best = Some(Hit {
+                t,
+                normal: Vector3::z(),
+                prim: usize::MAX,
+            });
         }
         for &k in active {
             let limit = best.map_or(f32::INFINITY, |b| b.t);
             if let Some((t, n)) = intersect(&self.prims[k].shape, o, d, limit) {
-                best = Some(Hit { t, normal: n, prim: k });
+                best = Some(Hit {
+                    t,
+                    normal: n,
+                    prim: k,
+                });
             }
         }
         best
@@ -305,7 +475,12 @@ impl SyntheticWorld {
     }
 }
 
-fn intersect(s: &Shape, o: Vector3<f32>, d: Vector3<f32>, limit: f32) -> Option<(f32, Vector3<f32>)> {
+fn intersect(
+    s: &Shape,
+    o: Vector3<f32>,
+    d: Vector3<f32>,
+    limit: f32,
+) -> Option<(f32, Vector3<f32>)> {
     match *s {
         Shape::Box { min, max } => {
             let mut t0 = 1e-3f32;
@@ -406,6 +581,9 @@ mod tests {
         }
         assert!(checked > 1000);
         // Only silhouette pixels may disagree (range noise moves points along the LiDAR ray).
-        assert!(on_sky * 100 < checked, "{on_sky} of {checked} object points project onto sky");
+        assert!(
+            on_sky * 100 < checked,
+            "{on_sky} of {checked} object points project onto sky"
+        );
     }
 }

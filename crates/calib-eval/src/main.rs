@@ -16,7 +16,10 @@ use clap::Parser;
 use report::{FrameRecord, Report, Summary};
 
 #[derive(Parser, Debug)]
-#[command(version, about = "Offline evaluation of the line-based LiDAR-camera calibrator under simulated drift")]
+#[command(
+    version,
+    about = "Offline evaluation of the line-based LiDAR-camera calibrator under simulated drift"
+)]
 struct Args {
     /// KITTI raw drive folder (the `*_sync` folder or one above it).
     #[arg(long, conflicts_with = "synthetic")]
@@ -44,6 +47,9 @@ struct Args {
     /// Frames from which the summary counts errors (the paper skips the first 10).
     #[arg(long, default_value_t = 10)]
     skip: usize,
+    /// Override a tunable, `KEY=VALUE` (repeatable); see `calib_eval::overrides` for the keys.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
     /// Frames with projection overlays (default: first, a middle one, last).
     #[arg(long, value_delimiter = ',')]
     overlays: Option<Vec<usize>>,
@@ -51,7 +57,9 @@ struct Args {
 
 fn main() {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     if let Err(e) = run(Args::parse()) {
@@ -70,7 +78,9 @@ fn run(args: Args) -> Result<()> {
         (None, Some(seed)) => {
             let n = match args.frames.as_deref() {
                 None => 60,
-                Some(s) => s.parse::<usize>().with_context(|| format!("--frames {s:?}: expected a frame count"))?,
+                Some(s) => s
+                    .parse::<usize>()
+                    .with_context(|| format!("--frames {s:?}: expected a frame count"))?,
             };
             (FrameSource::synthetic(seed, n), 0..n)
         }
@@ -85,7 +95,8 @@ fn run(args: Args) -> Result<()> {
         (None, Some(seed)) => Drift::paper_protocol(seed, total as u64, 1.0, 0.05, 0.5, 10),
         (None, None) => Drift::none(),
     };
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
     if args.paper_drift.is_some() {
         let p = args.out.join("drift.json");
         std::fs::write(&p, drift.to_json()).with_context(|| format!("writing {}", p.display()))?;
@@ -93,9 +104,15 @@ fn run(args: Args) -> Result<()> {
 
     let k = source.intrinsics();
     let t_calib = source.t_calib();
-    let cfg = EstimatorConfig::default();
+    let mut cfg = EstimatorConfig::default();
+    for kv in &args.set {
+        apply_override(&mut cfg, kv)?;
+    }
     let mut est = Estimator::new(cfg, k, t_calib);
-    let overlay_frames = args.overlays.clone().unwrap_or_else(|| vec![0, total / 2, total.saturating_sub(1)]);
+    let overlay_frames = args
+        .overlays
+        .clone()
+        .unwrap_or_else(|| vec![0, total / 2, total.saturating_sub(1)]);
     let mut records = Vec::with_capacity(total);
     eprintln!(
         "calib-eval: {} frames ({} x {} loops), {}x{} px, {} drift events",
@@ -114,16 +131,24 @@ fn run(args: Args) -> Result<()> {
         let truth = d * t_calib;
         let t0 = Instant::now();
         let rep = est
-            .update(&frame.image.view(), &ScanView { points: &frame.scan }, frame.stamp_s, f as u64)
+            .update(
+                &frame.image.view(),
+                &ScanView {
+                    points: &frame.scan,
+                },
+                frame.stamp_s,
+                f as u64,
+            )
             .map_err(|e| anyhow::anyhow!("frame {f} ({}): {e}", frame.source))?;
         let update_ms = t0.elapsed().as_secs_f64() * 1e3;
         let err = PoseError::between(&rep.extrinsic, &truth);
         let before = PoseError::between(&t_calib, &truth);
         eprintln!(
-            "frame {f:4} {:>12} {:>11} {:>6} conf {:.2}->{:.2} err rot [{:+.3} {:+.3} {:+.3}]° trans {:.1} cm | {:4} h {:4} v pts, {:3} segs, {} moves, {:.0} ms",
+            "frame {f:4} {:>12} {:>11} {:>6} grey {:.2} conf {:.2}->{:.2} err rot [{:+.3} {:+.3} {:+.3}]° trans {:.1} cm | {:4} h {:4} v pts, {:3} segs, {} moves, {:.0} ms",
             frame.source,
             rep.state.name(),
             rep.stage.name(),
+            rep.grey_share,
             rep.confidence_before,
             rep.confidence,
             err.rot_deg[0],
@@ -136,6 +161,7 @@ fn run(args: Args) -> Result<()> {
             rep.moves,
             update_ms
         );
+        tracing::debug!(frame = f, local_map = ?rep.local_map, lidar = ?rep.lidar, "frame detail");
         if overlay_frames.contains(&f) {
             let path = args.out.join(format!("overlay_{f:04}.png"));
             plot::overlay(&path, &frame.image, &est, &k, &t_calib, &rep.extrinsic)
@@ -164,21 +190,106 @@ fn run(args: Args) -> Result<()> {
     }
     let summary = Summary::compute(&records, args.skip);
     let events: Vec<u64> = drift.events.iter().map(|e| e.0).collect();
-    let report = Report { frames: records, summary };
+    let report = Report {
+        frames: records,
+        summary,
+    };
     let path = args.out.join("report.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", path.display()))?;
+    std::fs::write(&path, serde_json::to_string_pretty(&report)?)
+        .with_context(|| format!("writing {}", path.display()))?;
     let plot_path = args.out.join("error.png");
-    plot::error_plot(&plot_path, &report.frames, &events).with_context(|| format!("writing {}", plot_path.display()))?;
+    plot::error_plot(&plot_path, &report.frames, &events)
+        .with_context(|| format!("writing {}", plot_path.display()))?;
     report.summary.print(&mut std::io::stdout())?;
-    eprintln!("calib-eval: wrote {}, {} and overlays", path.display(), plot_path.display());
+    eprintln!(
+        "calib-eval: wrote {}, {} and overlays",
+        path.display(),
+        plot_path.display()
+    );
+    Ok(())
+}
+
+/// `--set KEY=VALUE` for the tunables worth sweeping from the command line.
+fn apply_override(cfg: &mut EstimatorConfig, kv: &str) -> Result<()> {
+    let Some((key, value)) = kv.split_once('=') else {
+        bail!("--set {kv:?}: expected KEY=VALUE")
+    };
+    let v: f64 = value
+        .parse()
+        .with_context(|| format!("--set {kv:?}: value is not a number"))?;
+    use calib_core::search::Steps;
+    match key {
+        "alpha" => cfg.alpha = v as f32,
+        "window" => cfg.window = v as usize,
+        "local_map_scans" => cfg.local_map_scans = v as usize,
+        "gate_z" => cfg.gate_z = v,
+        "accept_fc" => cfg.accept_fc = v,
+        "calibrated_fc" => cfg.calibrated_fc = v,
+        "coarse_tau_px" => cfg.image.coarse_tau_px = v as f32,
+        "fine_sigma_px" => cfg.image.fine_sigma_px = v as f32,
+        "fine_contrast_radius_px" => cfg.image.fine_contrast_radius_px = v as usize,
+        "coarse_contrast_radius_px" => cfg.image.coarse_contrast_radius_px = v as usize,
+        "min_segment_px" => cfg.image.min_segment_px = v,
+        "lsd_scale" => cfg.image.lsd_scale = v,
+        "grey_radius_px" => cfg.grey_radius_px = v as f32,
+        "grey_enter_fine" => cfg.grey_enter_fine = v as f32,
+        "grey_stay_fine" => cfg.grey_stay_fine = v as f32,
+        "max_points_per_frame" => cfg.max_points_per_frame = v as usize,
+        "fine_trans_step_m" => {
+            cfg.fine_steps = Steps {
+                trans: v,
+                ..cfg.fine_steps
+            };
+            cfg.fine_min_steps = Steps {
+                trans: v / 4.0,
+                ..cfg.fine_min_steps
+            };
+        }
+        "fine_rot_step_deg" => {
+            cfg.fine_steps = Steps {
+                rot: v.to_radians(),
+                ..cfg.fine_steps
+            };
+            cfg.fine_min_steps = Steps {
+                rot: v.to_radians() / 4.0,
+                ..cfg.fine_min_steps
+            };
+        }
+        "coarse_rot_step_deg" => {
+            cfg.coarse_steps = Steps {
+                rot: v.to_radians(),
+                ..cfg.coarse_steps
+            };
+            cfg.coarse_min_steps = Steps {
+                rot: v.to_radians() / 4.0,
+                ..cfg.coarse_min_steps
+            };
+        }
+        "max_update_deg" => cfg.max_update_deg = v,
+        "max_offset_deg" => cfg.max_offset_deg = v,
+        "deskew" => cfg.lidar.deskew = v != 0.0,
+        "equalize" => cfg.image.equalize = v != 0.0,
+        "min_jump_m" => cfg.lidar.min_jump_m = v as f32,
+        "min_vertical_rings" => cfg.lidar.min_vertical_rings = v as usize,
+        _ => bail!("--set {kv:?}: unknown key {key}"),
+    }
     Ok(())
 }
 
 fn parse_range(s: Option<&str>, len: usize) -> Result<std::ops::Range<usize>> {
     let Some(s) = s else { return Ok(0..len) };
-    let Some((a, b)) = s.split_once("..") else { bail!("--frames {s:?}: expected A..B") };
-    let a: usize = a.parse().with_context(|| format!("--frames {s:?}: bad start"))?;
-    let b: usize = if b.is_empty() { len } else { b.parse().with_context(|| format!("--frames {s:?}: bad end"))? };
+    let Some((a, b)) = s.split_once("..") else {
+        bail!("--frames {s:?}: expected A..B")
+    };
+    let a: usize = a
+        .parse()
+        .with_context(|| format!("--frames {s:?}: bad start"))?;
+    let b: usize = if b.is_empty() {
+        len
+    } else {
+        b.parse()
+            .with_context(|| format!("--frames {s:?}: bad end"))?
+    };
     if a >= b || b > len {
         bail!("--frames {s:?}: the drive has frames 0..{len}");
     }

@@ -43,11 +43,11 @@ pub fn error_plot(path: &Path, frames: &[FrameRecord], events: &[u64]) -> Result
             * 110.0;
         let colors = [RED, RGBColor(0, 150, 0), BLUE];
         let panel = |area: &DrawingArea<BitMapBackend, plotters::coord::Shift>,
-                         title: &str,
-                         ymax: f64,
-                         unit: &str,
-                         get: &dyn Fn(&FrameRecord) -> [f64; 3],
-                         names: [&str; 3]|
+                     title: &str,
+                     ymax: f64,
+                     unit: &str,
+                     get: &dyn Fn(&FrameRecord) -> [f64; 3],
+                     names: [&str; 3]|
          -> Result<()> {
             let mut chart = ChartBuilder::on(area)
                 .caption(title, ("sans-serif", 22))
@@ -55,16 +55,29 @@ pub fn error_plot(path: &Path, frames: &[FrameRecord], events: &[u64]) -> Result
                 .x_label_area_size(36)
                 .y_label_area_size(60)
                 .build_cartesian_2d(0f64..n, -ymax..ymax)?;
-            chart.configure_mesh().x_desc("frame").y_desc(unit).label_style(("sans-serif", 15)).draw()?;
+            chart
+                .configure_mesh()
+                .x_desc("frame")
+                .y_desc(unit)
+                .label_style(("sans-serif", 15))
+                .draw()?;
             for &e in events {
-                chart.draw_series(LineSeries::new(vec![(e as f64, -ymax), (e as f64, ymax)], BLACK.mix(0.25)))?;
+                chart.draw_series(LineSeries::new(
+                    vec![(e as f64, -ymax), (e as f64, ymax)],
+                    BLACK.mix(0.25),
+                ))?;
             }
             for (a, name) in names.iter().enumerate() {
                 let c = colors[a];
                 chart
-                    .draw_series(LineSeries::new(frames.iter().map(|r| (r.frame as f64, get(r)[a])), c.stroke_width(2)))?
+                    .draw_series(LineSeries::new(
+                        frames.iter().map(|r| (r.frame as f64, get(r)[a])),
+                        c.stroke_width(2),
+                    ))?
                     .label(*name)
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
+                    .legend(move |(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2))
+                    });
             }
             chart
                 .configure_series_labels()
@@ -80,14 +93,24 @@ pub fn error_plot(path: &Path, frames: &[FrameRecord], events: &[u64]) -> Result
             rot_max,
             "deg",
             &|r| [r.rot_err_deg[0], r.rot_err_deg[1], r.rot_err_deg[2]],
-            ["about camera x (pitch)", "about camera y (yaw)", "about camera z (roll)"],
+            [
+                "about camera x (pitch)",
+                "about camera y (yaw)",
+                "about camera z (roll)",
+            ],
         )?;
         panel(
             &bottom,
             "translation error of the estimate",
             tr_max,
             "cm",
-            &|r| [r.trans_err_m[0] * 100.0, r.trans_err_m[1] * 100.0, r.trans_err_m[2] * 100.0],
+            &|r| {
+                [
+                    r.trans_err_m[0] * 100.0,
+                    r.trans_err_m[1] * 100.0,
+                    r.trans_err_m[2] * 100.0,
+                ]
+            },
             ["x (right)", "y (down)", "z (forward)"],
         )?;
         root.present()?;
@@ -100,10 +123,19 @@ pub fn error_plot(path: &Path, frames: &[FrameRecord], events: &[u64]) -> Result
 /// The image twice, stacked: LiDAR line points projected with the starting calibration (top) and with
 /// the estimate after this frame (bottom). Red: horizontal line points, green: vertical ones, blue:
 /// the LSD segments the score map is built from.
-pub fn overlay(path: &Path, image: &Image, est: &Estimator, k: &Intrinsics, before: &Pose, after: &Pose) -> Result<()> {
+pub fn overlay(
+    path: &Path,
+    image: &Image,
+    est: &Estimator,
+    k: &Intrinsics,
+    before: &Pose,
+    after: &Pose,
+) -> Result<()> {
     let (w, h) = (image.width, image.height);
     let base: image::RgbImage = match image.format {
-        PixelFormat::Rgb8 => image::RgbImage::from_raw(w, h, image.data.clone()).context("image size")?,
+        PixelFormat::Rgb8 => {
+            image::RgbImage::from_raw(w, h, image.data.clone()).context("image size")?
+        }
         PixelFormat::Gray8 => {
             let g = image::GrayImage::from_raw(w, h, image.data.clone()).context("image size")?;
             image::DynamicImage::ImageLuma8(g).to_rgb8()
@@ -120,13 +152,18 @@ pub fn overlay(path: &Path, image: &Image, est: &Estimator, k: &Intrinsics, befo
             let n = ((s[2] - s[0]).hypot(s[3] - s[1]) * 2.0) as usize + 1;
             for t in 0..=n {
                 let f = t as f32 / n as f32;
-                let (x, y) = ((s[0] + f * (s[2] - s[0])).round(), (s[1] + f * (s[3] - s[1])).round());
+                let (x, y) = (
+                    (s[0] + f * (s[2] - s[0])).round(),
+                    (s[1] + f * (s[3] - s[1])).round(),
+                );
                 if x >= 0.0 && y >= 0.0 && (x as u32) < w && (y as u32) < h {
                     out.put_pixel(x as u32, y as u32 + y0, image::Rgb([60, 120, 255]));
                 }
             }
         }
-        let Some((hz, vt)) = est.newest_lines() else { continue };
+        let Some((hz, vt)) = est.newest_lines() else {
+            continue;
+        };
         let proj = Projection::new(k, pose);
         for (cloud, color) in [(hz, [255u8, 40, 40]), (vt, [40, 255, 40])] {
             let m = &proj.m;

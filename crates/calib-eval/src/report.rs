@@ -88,15 +88,42 @@ impl Summary {
             frames: records.len(),
             skip,
             frames_counted: counted.len(),
-            rot_mean_deg: counted.iter().map(|r| axis_mean(&r.rot_err_deg)).sum::<f64>() / n,
-            rot_max_deg: counted.iter().map(|r| axis_max(&r.rot_err_deg)).fold(0.0, f64::max),
+            rot_mean_deg: counted
+                .iter()
+                .map(|r| axis_mean(&r.rot_err_deg))
+                .sum::<f64>()
+                / n,
+            rot_max_deg: counted
+                .iter()
+                .map(|r| axis_max(&r.rot_err_deg))
+                .fold(0.0, f64::max),
             rot_angle_mean_deg: counted.iter().map(|r| r.rot_err_angle_deg).sum::<f64>() / n,
-            rot_angle_max_deg: counted.iter().map(|r| r.rot_err_angle_deg).fold(0.0, f64::max),
+            rot_angle_max_deg: counted
+                .iter()
+                .map(|r| r.rot_err_angle_deg)
+                .fold(0.0, f64::max),
             trans_mean_cm: counted.iter().map(|r| norm(&r.trans_err_m)).sum::<f64>() / n * 100.0,
-            trans_max_cm: counted.iter().map(|r| norm(&r.trans_err_m)).fold(0.0, f64::max) * 100.0,
-            uncorrected_rot_mean_deg: counted.iter().map(|r| axis_mean(&r.uncorrected_rot_err_deg)).sum::<f64>() / n,
-            uncorrected_rot_angle_mean_deg: counted.iter().map(|r| angle(&r.uncorrected_rot_err_deg)).sum::<f64>() / n,
-            uncorrected_trans_mean_cm: counted.iter().map(|r| norm(&r.uncorrected_trans_err_m)).sum::<f64>() / n * 100.0,
+            trans_max_cm: counted
+                .iter()
+                .map(|r| norm(&r.trans_err_m))
+                .fold(0.0, f64::max)
+                * 100.0,
+            uncorrected_rot_mean_deg: counted
+                .iter()
+                .map(|r| axis_mean(&r.uncorrected_rot_err_deg))
+                .sum::<f64>()
+                / n,
+            uncorrected_rot_angle_mean_deg: counted
+                .iter()
+                .map(|r| angle(&r.uncorrected_rot_err_deg))
+                .sum::<f64>()
+                / n,
+            uncorrected_trans_mean_cm: counted
+                .iter()
+                .map(|r| norm(&r.uncorrected_trans_err_m))
+                .sum::<f64>()
+                / n
+                * 100.0,
             update_ms_p50: percentile(&times, 0.5),
             update_ms_p90: percentile(&times, 0.9),
             update_ms_p99: percentile(&times, 0.99),
@@ -107,24 +134,54 @@ impl Summary {
     }
 
     pub fn print(&self, w: &mut impl std::io::Write) -> std::io::Result<()> {
-        writeln!(w, "summary over frames >= {} ({} of {} frames)", self.skip, self.frames_counted, self.frames)?;
+        writeln!(
+            w,
+            "summary over frames >= {} ({} of {} frames)",
+            self.skip, self.frames_counted, self.frames
+        )?;
         writeln!(w, "  {:<34} {:>10} {:>12}", "", "estimate", "uncorrected")?;
-        writeln!(w, "  {:<34} {:>10.3} {:>12.3}", "rotation mean, per axis (deg)", self.rot_mean_deg, self.uncorrected_rot_mean_deg)?;
-        writeln!(w, "  {:<34} {:>10.3} {:>12}", "rotation max, per axis (deg)", self.rot_max_deg, "")?;
         writeln!(
             w,
             "  {:<34} {:>10.3} {:>12.3}",
-            "rotation mean, geodesic (deg)", self.rot_angle_mean_deg, self.uncorrected_rot_angle_mean_deg
+            "rotation mean, per axis (deg)", self.rot_mean_deg, self.uncorrected_rot_mean_deg
         )?;
-        writeln!(w, "  {:<34} {:>10.3} {:>12}", "rotation max, geodesic (deg)", self.rot_angle_max_deg, "")?;
-        writeln!(w, "  {:<34} {:>10.2} {:>12.2}", "translation mean (cm)", self.trans_mean_cm, self.uncorrected_trans_mean_cm)?;
-        writeln!(w, "  {:<34} {:>10.2} {:>12}", "translation max (cm)", self.trans_max_cm, "")?;
+        writeln!(
+            w,
+            "  {:<34} {:>10.3} {:>12}",
+            "rotation max, per axis (deg)", self.rot_max_deg, ""
+        )?;
+        writeln!(
+            w,
+            "  {:<34} {:>10.3} {:>12.3}",
+            "rotation mean, geodesic (deg)",
+            self.rot_angle_mean_deg,
+            self.uncorrected_rot_angle_mean_deg
+        )?;
+        writeln!(
+            w,
+            "  {:<34} {:>10.3} {:>12}",
+            "rotation max, geodesic (deg)", self.rot_angle_max_deg, ""
+        )?;
+        writeln!(
+            w,
+            "  {:<34} {:>10.2} {:>12.2}",
+            "translation mean (cm)", self.trans_mean_cm, self.uncorrected_trans_mean_cm
+        )?;
+        writeln!(
+            w,
+            "  {:<34} {:>10.2} {:>12}",
+            "translation max (cm)", self.trans_max_cm, ""
+        )?;
         writeln!(
             w,
             "  update time (ms): p50 {:.1}  p90 {:.1}  p99 {:.1}  max {:.1}",
             self.update_ms_p50, self.update_ms_p90, self.update_ms_p99, self.update_ms_max
         )?;
-        writeln!(w, "  updates published: {}   states: {:?}", self.updates_published, self.states)?;
+        writeln!(
+            w,
+            "  updates published: {}   states: {:?}",
+            self.updates_published, self.states
+        )?;
         Ok(())
     }
 }
