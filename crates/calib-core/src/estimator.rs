@@ -25,6 +25,9 @@ pub struct EstimatorConfig {
     pub alpha: f32,
     pub coarse_steps: Steps,
     pub coarse_min_steps: Steps,
+    /// The coarse climb starts from the best of a `(2·half + 1)³` rotation grid of this step.
+    pub coarse_grid_step_deg: f64,
+    pub coarse_grid_half: i32,
     pub fine_steps: Steps,
     pub fine_min_steps: Steps,
     /// Iteration cap: neighbour jumps per frame.
@@ -71,6 +74,8 @@ impl Default for EstimatorConfig {
             alpha: 0.65,
             coarse_steps: Steps::deg_m(0.4, 0.0),
             coarse_min_steps: Steps::deg_m(0.1, 0.0),
+            coarse_grid_step_deg: 0.4,
+            coarse_grid_half: 3,
             fine_steps: Steps::deg_m(0.1, 0.02),
             fine_min_steps: Steps::deg_m(0.025, 0.005),
             max_moves: 120,
@@ -520,10 +525,20 @@ impl Estimator {
         // wide map has no translation resolution anyway), then, once enough points sit near lines,
         // the fine 6-DoF climb on the thin map from there. Running the coarse climb every frame keeps
         // a sudden mount shift of a degree within reach of the fine stage.
-        let coarse = self.searcher.climb(
+        let (grid_start, _) = self.searcher.best_rotation_on_grid(
             window,
             &k,
             &self.accepted,
+            Stage::Coarse,
+            alpha,
+            self.cfg.coarse_grid_step_deg.to_radians(),
+            self.cfg.coarse_grid_half,
+            &bounds,
+        );
+        let coarse = self.searcher.climb(
+            window,
+            &k,
+            &grid_start,
             Stage::Coarse,
             alpha,
             self.cfg.coarse_steps,

@@ -253,6 +253,8 @@ pub struct LidarFeatures {
     members: Vec<u32>,
     /// +1 when the azimuth grows along the scan order (counter-clockwise), −1 otherwise.
     spin: f32,
+    /// Mean elevation step between adjacent rows (radians).
+    ring_spacing: f32,
 }
 
 /// Candidate kinds by the side their background lies on: the ring above / below (horizontal line
@@ -283,6 +285,7 @@ impl LidarFeatures {
             stack: Vec::with_capacity(cells),
             members: Vec::with_capacity(cells),
             spin: 1.0,
+            ring_spacing: 0.007,
         }
     }
 
@@ -457,6 +460,13 @@ impl LidarFeatures {
             .sort_unstable_by(|&a, &b| mean(b as usize, self).total_cmp(&mean(a as usize, self)));
         for (row, &ring) in order[..rings].iter().enumerate() {
             self.ring_rank[ring as usize] = row as u16;
+        }
+        let (top, bottom) = (
+            mean(order[0] as usize, self),
+            mean(order[rings - 1] as usize, self),
+        );
+        if top.is_finite() && bottom.is_finite() && rings > 1 {
+            self.ring_spacing = ((top - bottom) / (rings - 1) as f64).max(1e-4) as f32;
         }
         // One column per point of the median ring: the sensor's own azimuth resolution.
         let mut per_ring = [0u32; MAX_RINGS];
@@ -647,7 +657,13 @@ impl LidarFeatures {
                 }
                 let p = pts[self.cell[idx] as usize];
                 let r = self.range[idx];
-                let thr = self.cfg.neighbour_min_m.max(self.cfg.neighbour_rel * r);
+                // Adjacent rings are `r · spacing` apart on a surface facing the sensor: a sparse
+                // 16-ring sensor needs a looser threshold than a 64-ring one.
+                let thr = self
+                    .cfg
+                    .neighbour_min_m
+                    .max(self.cfg.neighbour_rel * r)
+                    .max(2.5 * r * self.ring_spacing);
                 let thr2 = thr * thr;
                 let mut near = false;
                 'outer: for dr in [-1isize, 1] {

@@ -87,6 +87,7 @@ pub struct Searcher {
     features: Vec<[f64; 28]>,
     /// Move to the best neighbour instead of the first better one.
     pub steepest: bool,
+    grid: Vec<(Pose, f64)>,
 }
 
 /// Candidates evaluated together: the first better one within a block wins, in the fixed order.
@@ -133,6 +134,7 @@ impl Searcher {
             fit_rhs: SVector::zeros(),
             features,
             steepest: false,
+            grid: Vec::with_capacity(15 * 15 * 15),
         }
     }
 
@@ -270,6 +272,54 @@ impl Searcher {
         }
     }
 
+    /// The best rotation on a `(2n+1)³` grid of `step` around `center` (rotation about the camera axes,
+    /// translation held), by window score: the start of the coarse climb, so that it begins in the
+    /// best basin within reach instead of the nearest one.
+    #[allow(clippy::too_many_arguments)]
+    pub fn best_rotation_on_grid(
+        &mut self,
+        frames: &[&WindowFrame],
+        k: &Intrinsics,
+        center: &Pose,
+        stage: Stage,
+        alpha: f32,
+        step: f64,
+        n: i32,
+        bounds: &Bounds,
+    ) -> (Pose, f64) {
+        let side = (2 * n + 1) as usize;
+        let count = side * side * side;
+        let grid = &mut self.grid;
+        grid.clear();
+        for i in 0..count {
+            let (a, b, c) = (
+                (i % side) as i32 - n,
+                ((i / side) % side) as i32 - n,
+                (i / (side * side)) as i32 - n,
+            );
+            let d = Delta::new(
+                a as f64 * step,
+                b as f64 * step,
+                c as f64 * step,
+                0.0,
+                0.0,
+                0.0,
+            );
+            grid.push((perturb(center, &d), f64::NEG_INFINITY));
+        }
+        grid.par_iter_mut().for_each(|(p, s)| {
+            if bounds.contains(p) {
+                *s = Self::window_score(frames, k, p, stage, alpha);
+            }
+        });
+        self.grid
+            .iter()
+            .cloned()
+            .fold((*center, f64::NEG_INFINITY), |best, g| {
+                if g.1 > best.1 { g } else { best }
+            })
+    }
+
     /// Levinson & Thrun's F_c: the share of the 728 neighbours at `steps` that score lower than
     /// `center`, plus a quadratic fit of those 729 scores (the neighbour scores stay in the searcher
     /// for [`Searcher::covariance`]).
@@ -293,17 +343,18 @@ impl Searcher {
             .filter(|s| !s.is_nan())
             .fold(f64::NEG_INFINITY, f64::max);
         let best_index = self.scores.iter().position(|&s| s == best).unwrap_or(0);
-        // Frozen (not evaluated) neighbours enter the fit as flat: no curvature, maximal variance.
-        for s in self.scores.iter_mut().filter(|s| s.is_nan()) {
-            *s = c;
+        let mut mask = [true; NEIGHBOURS];
+        for (e, s) in mask.iter_mut().zip(self.scores.iter_mut()) {
+            if s.is_nan() {
+                *e = false;
+                *s = c;
+            }
         }
-        let covariance = self.fit(
-            c,
-            Steps {
-                trans: if steps.trans == 0.0 { 1.0 } else { steps.trans },
-                ..steps
-            },
-        );
+        let fit_steps = Steps {
+            trans: if steps.trans == 0.0 { 1.0 } else { steps.trans },
+            ..steps
+        };
+        let covariance = self.fit(c, fit_steps, &mask);
         Neighbourhood {
             center_score: c,
             fraction_lower: lower as f64 / evaluated as f64,
@@ -317,17 +368,44 @@ impl Searcher {
     /// Quadratic fit `s ≈ c + gᵀx + ½ xᵀHx` over the 3⁶ grid (x in step units), then the covariance
     /// `Σ = 2 σ_res (−H)⁻¹` in physical units: the region where the fitted score falls by the fit's
     /// residual noise. Flat or upward-curved directions get a large, clamped variance.
-    fn fit(&mut self, center_score: f64, steps: Steps) -> Matrix6<f64> {
+    fn fit(
+        &mut self,
+        center_score: f64,
+        steps: Steps,
+        evaluated: &[bool; NEIGHBOURS],
+    ) -> Matrix6<f64> {
         self.fit_rhs.fill(0.0);
         let mut all = [0.0f64; 729];
         all[0] = center_score;
         all[1..].copy_from_slice(&self.scores);
-        for (f, &s) in self.features.iter().zip(all.iter()) {
+        let mut used = [true; 729];
+        used[1..].copy_from_slice(evaluated);
+        let n_used = used.iter().filter(|&&u| u).count();
+        // Only evaluated neighbours enter the fit; with translation frozen the translation terms have
+        // no data, and the small ridge keeps their coefficients (so their curvature) at zero.
+        let mut a = if n_used == 729 {
+            SMatrix::<f64, 28, 28>::zeros()
+        } else {
+            SMatrix::<f64, 28, 28>::identity() * 1e-9
+        };
+        for ((f, &s), &u) in self.features.iter().zip(all.iter()).zip(used.iter()) {
+            if !u {
+                continue;
+            }
             for (j, fj) in f.iter().enumerate() {
                 self.fit_rhs[j] += fj * s;
             }
+            if n_used != 729 {
+                let v = SVector::<f64, 28>::from_row_slice(f);
+                a += v * v.transpose();
+            }
         }
-        let coef = self.fit_inv * self.fit_rhs;
+        let inv = if n_used == 729 {
+            self.fit_inv
+        } else {
+            a.try_inverse().unwrap_or_else(SMatrix::identity)
+        };
+        let coef = inv * self.fit_rhs;
         let mut h = Matrix6::zeros();
         let mut idx = 7;
         for i in 0..6 {

@@ -267,6 +267,8 @@ fn apply_override(cfg: &mut EstimatorConfig, kv: &str) -> Result<()> {
         }
         "max_update_deg" => cfg.max_update_deg = v,
         "max_offset_deg" => cfg.max_offset_deg = v,
+        "coarse_grid_step_deg" => cfg.coarse_grid_step_deg = v,
+        "coarse_grid_half" => cfg.coarse_grid_half = v as i32,
         "deskew" => cfg.lidar.deskew = v != 0.0,
         "equalize" => cfg.image.equalize = v != 0.0,
         "min_jump_m" => cfg.lidar.min_jump_m = v as f32,

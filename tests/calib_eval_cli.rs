@@ -1,0 +1,205 @@
+//! `calib-eval` as a real process: the report contract, and bad input refused with the file named.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use calib_system_tests::{built, write_synthetic_drive};
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("calib-eval-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("scratch dir");
+    d
+}
+
+fn eval(args: &[&str]) -> std::process::Output {
+    Command::new(built("calib-eval", "bin", "calib-eval"))
+        .args(args)
+        .output()
+        .expect("calib-eval runs")
+}
+
+#[test]
+fn synthetic_run_writes_the_report_contract_and_plots() {
+    let out_dir = scratch("synthetic");
+    let out = out_dir.to_str().expect("utf-8 path");
+    let o = eval(&[
+        "--synthetic",
+        "1",
+        "--paper-drift",
+        "3",
+        "--frames",
+        "6",
+        "--out",
+        out,
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).expect("report.json"))
+            .expect("valid JSON");
+    let frames = report["frames"].as_array().expect("frames array");
+    assert_eq!(frames.len(), 6);
+    for (k, f) in frames.iter().enumerate() {
+        assert_eq!(f["frame"].as_u64(), Some(k as u64));
+        assert!(
+            f["source"]
+                .as_str()
+                .is_some_and(|s| s.starts_with("synthetic-"))
+        );
+        assert_eq!(f["T_cam_lidar"].as_array().map(Vec::len), Some(16));
+        assert!(
+            f["confidence"]
+                .as_f64()
+                .is_some_and(|c| (0.0..=1.0).contains(&c))
+        );
+        assert!(
+            ["monitoring", "correcting", "converged", "featureless"]
+                .contains(&f["state"].as_str().unwrap_or(""))
+        );
+        assert!(f["update_ms"].as_f64().is_some_and(|t| t > 0.0));
+    }
+    assert!(report["summary"]["rot_mean_deg"].is_number());
+    for png in ["error.png", "overlay_0000.png", "overlay_0005.png"] {
+        let bytes = std::fs::read(out_dir.join(png)).unwrap_or_else(|_| panic!("{png} missing"));
+        assert_eq!(&bytes[..4], b"\x89PNG", "{png} is not a PNG");
+    }
+    assert!(out_dir.join("drift.json").is_file());
+    assert!(String::from_utf8_lossy(&o.stdout).contains("rotation mean, per axis"));
+}
+
+#[test]
+fn a_kitti_layout_drive_runs_and_loops() {
+    let dir = scratch("drive-ok");
+    let drive = write_synthetic_drive(&dir, 2, 4);
+    let out = dir.join("out");
+    let o = eval(&[
+        "--kitti-raw",
+        drive.to_str().expect("utf-8"),
+        "--loops",
+        "2",
+        "--out",
+        out.to_str().expect("utf-8"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("report.json")).expect("report"))
+            .expect("json");
+    assert_eq!(report["frames"].as_array().map(Vec::len), Some(8));
+    assert_eq!(report["frames"][4]["source"].as_str(), Some("0000000000"));
+}
+
+/// Break one file of a fresh drive, run, and expect a non-zero exit whose message names `culprit`.
+fn refused(name: &str, break_it: impl FnOnce(&Path), culprit: &str, extra: &[&str]) {
+    let dir = scratch(name);
+    let drive = write_synthetic_drive(&dir, 2, 2);
+    break_it(&drive);
+    let out = dir.join("out");
+    let mut args = vec![
+        "--kitti-raw",
+        drive.to_str().expect("utf-8"),
+        "--out",
+        out.to_str().expect("utf-8"),
+    ];
+    args.extend_from_slice(extra);
+    let o = eval(&args);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{name}: accepted bad input");
+    assert!(
+        err.contains(culprit),
+        "{name}: message does not name {culprit}: {err}"
+    );
+    assert!(!err.contains("panicked"), "{name}: panicked: {err}");
+}
+
+fn bin(drive: &Path) -> PathBuf {
+    drive.join("velodyne_points/data/0000000001.bin")
+}
+
+fn png(drive: &Path) -> PathBuf {
+    drive.join("image_02/data/0000000001.png")
+}
+
+#[test]
+fn bad_input_is_refused_with_the_file_named() {
+    refused(
+        "bin-size",
+        |d| std::fs::write(bin(d), [0u8; 17]).expect("write"),
+        "0000000001.bin",
+        &[],
+    );
+    refused(
+        "bin-empty",
+        |d| std::fs::write(bin(d), []).expect("write"),
+        "0000000001.bin",
+        &[],
+    );
+    refused(
+        "bin-nan",
+        |d| {
+            let mut b = std::fs::read(bin(d)).expect("read");
+            b[16..20].copy_from_slice(&f32::NAN.to_le_bytes());
+            std::fs::write(bin(d), b).expect("write");
+        },
+        "0000000001.bin",
+        &[],
+    );
+    refused(
+        "png-truncated",
+        |d| {
+            let b = std::fs::read(png(d)).expect("read");
+            std::fs::write(png(d), &b[..b.len() / 2]).expect("write");
+        },
+        "0000000001.png",
+        &[],
+    );
+    refused(
+        "png-size",
+        |d| image::RgbImage::new(640, 200).save(png(d)).expect("write"),
+        "0000000001.png",
+        &[],
+    );
+    refused(
+        "calib-missing",
+        |d| {
+            std::fs::remove_file(d.parent().expect("date dir").join("calib_cam_to_cam.txt"))
+                .expect("rm")
+        },
+        "calib_cam_to_cam.txt",
+        &[],
+    );
+    refused(
+        "calib-garbled",
+        |d| {
+            std::fs::write(
+                d.parent().expect("date dir").join("calib_velo_to_cam.txt"),
+                "R: 1 0 zero\nT: 0 0 0\n",
+            )
+            .expect("write")
+        },
+        "calib_velo_to_cam.txt",
+        &[],
+    );
+    refused(
+        "calib-not-rigid",
+        |d| {
+            std::fs::write(
+                d.parent().expect("date dir").join("calib_velo_to_cam.txt"),
+                "R: 2 0 0 0 1 0 0 0 1\nT: 0 0 0\n",
+            )
+            .expect("write")
+        },
+        "calib_velo_to_cam.txt",
+        &[],
+    );
+    let drift = std::env::temp_dir().join(format!(
+        "calib-eval-test-{}-bad-drift.json",
+        std::process::id()
+    ));
+    std::fs::write(&drift, "{\"events\": [{\"frame\": 0, \"D\": [1, 0, 0]}").expect("write");
+    refused(
+        "drift",
+        |_| {},
+        "bad-drift.json",
+        &["--drift", drift.to_str().expect("utf-8")],
+    );
+}

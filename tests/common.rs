@@ -1,0 +1,148 @@
+//! Helpers shared by the system tests: running the estimator over a drifting source, locating the
+//! built binaries, and writing a KITTI-layout drive from the synthetic world.
+
+use std::path::{Path, PathBuf};
+
+use calib_core::geometry::{Pose, PoseError};
+use calib_core::{CalibrationState, Estimator, EstimatorConfig, ScanView};
+use calib_datasets::{Drift, FrameSource, apply_drift};
+
+/// What one run produced, frame by frame.
+pub struct Run {
+    pub errors: Vec<PoseError>,
+    pub uncorrected: Vec<PoseError>,
+    pub states: Vec<CalibrationState>,
+    pub published: Vec<Pose>,
+}
+
+/// Run the estimator over `frames` frames of `source` (looping), the mount drifting by `drift`.
+pub fn run(source: &FrameSource, drift: &Drift, frames: usize) -> Run {
+    let t_calib = source.t_calib();
+    let mut est = Estimator::new(EstimatorConfig::default(), source.intrinsics(), t_calib);
+    let mut out = Run {
+        errors: vec![],
+        uncorrected: vec![],
+        states: vec![],
+        published: vec![],
+    };
+    for f in 0..frames {
+        let mut fr = source.load(f % source.len()).expect("frame loads");
+        let d = drift.at(f as u64);
+        apply_drift(&mut fr.scan, &t_calib, &d);
+        let truth = d * t_calib;
+        let r = est
+            .update(
+                &fr.image.view(),
+                &ScanView { points: &fr.scan },
+                fr.stamp_s,
+                f as u64,
+            )
+            .expect("valid frame");
+        out.errors.push(PoseError::between(&r.extrinsic, &truth));
+        out.uncorrected.push(PoseError::between(&t_calib, &truth));
+        out.states.push(r.state);
+        out.published.push(r.extrinsic);
+    }
+    out
+}
+
+/// Mean over frames `skip..` of the mean absolute per-axis rotation error (degrees).
+pub fn mean_axis_deg(errors: &[PoseError], skip: usize) -> f64 {
+    let e = &errors[skip.min(errors.len())..];
+    e.iter().map(|x| x.mean_axis_deg()).sum::<f64>() / e.len().max(1) as f64
+}
+
+/// The shared KITTI drive beside the repository. Panics (fails the test) when it is missing: the
+/// KITTI tests must never pass by skipping.
+pub fn kitti_drive() -> PathBuf {
+    let p =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/kitti/2011_09_26_drive_0013");
+    assert!(
+        p.is_dir(),
+        "KITTI drive missing at {} — the shared data must sit beside the repository (see README)",
+        p.display()
+    );
+    p
+}
+
+/// A binary (`kind` = "bin") or example of package `package`, built in release mode (cargo makes
+/// this a no-op when it is up to date), as a path to run as a real process.
+pub fn built(package: &str, kind: &str, name: &str) -> PathBuf {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let status = std::process::Command::new(env!("CARGO"))
+        .current_dir(&root)
+        .args([
+            "build",
+            "--release",
+            "--quiet",
+            "-p",
+            package,
+            &format!("--{kind}"),
+            name,
+        ])
+        .status()
+        .expect("cargo runs");
+    assert!(
+        status.success(),
+        "building {kind} {name} of {package} failed"
+    );
+    let target = std::env::var_os("CARGO_TARGET_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root.join("target"));
+    let p = match kind {
+        "example" => target.join("release").join("examples").join(name),
+        _ => target.join("release").join(name),
+    };
+    assert!(p.is_file(), "{name} not found at {}", p.display());
+    p
+}
+
+/// Write `frames` synthetic frames as a KITTI raw drive (`<dir>/2000_01_01/2000_01_01_drive_0001_sync`),
+/// with calibration files beside it as in the official layout. Returns the drive folder.
+pub fn write_synthetic_drive(dir: &Path, seed: u64, frames: usize) -> PathBuf {
+    let world = calib_datasets::SyntheticWorld::new(seed);
+    let date = dir.join("2000_01_01");
+    let drive = date.join("2000_01_01_drive_0001_sync");
+    let img_dir = drive.join("image_02").join("data");
+    let velo_dir = drive.join("velodyne_points").join("data");
+    std::fs::create_dir_all(&img_dir).expect("mkdir");
+    std::fs::create_dir_all(&velo_dir).expect("mkdir");
+    let mut stamps = String::new();
+    for i in 0..frames {
+        let f = world.frame(i);
+        let img =
+            image::RgbImage::from_raw(f.image.width, f.image.height, f.image.data).expect("rgb");
+        img.save(img_dir.join(format!("{i:010}.png"))).expect("png");
+        let mut bytes = Vec::with_capacity(f.scan.len() * 16);
+        for p in &f.scan {
+            for v in p {
+                bytes.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        std::fs::write(velo_dir.join(format!("{i:010}.bin")), bytes).expect("bin");
+        stamps += &format!("2000-01-01 12:00:{:012.9}\n", 10.0 + f.stamp_s);
+    }
+    std::fs::write(drive.join("velodyne_points").join("timestamps.txt"), stamps).expect("stamps");
+    // T_cam_lidar = R_rect · [R|T] with R_rect = I and P_rect_02 = [K | 0].
+    let k = world.intrinsics;
+    let m = world.t_cam_lidar.to_homogeneous();
+    let r: Vec<String> = (0..3)
+        .flat_map(|i| (0..3).map(move |j| (i, j)))
+        .map(|(i, j)| format!("{:.12e}", m[(i, j)]))
+        .collect();
+    let t: Vec<String> = (0..3).map(|i| format!("{:.12e}", m[(i, 3)])).collect();
+    std::fs::write(
+        date.join("calib_velo_to_cam.txt"),
+        format!("calib_time: now\nR: {}\nT: {}\n", r.join(" "), t.join(" ")),
+    )
+    .expect("velo");
+    std::fs::write(
+        date.join("calib_cam_to_cam.txt"),
+        format!(
+            "calib_time: now\nR_rect_00: 1 0 0 0 1 0 0 0 1\nP_rect_02: {} 0 {} 0 0 {} {} 0 0 0 1 0\n",
+            k.fx, k.cx, k.fy, k.cy
+        ),
+    )
+    .expect("cam");
+    drive
+}

@@ -1,0 +1,74 @@
+//! Every example is also an end-to-end test: run it as a process and check what it prints.
+
+use calib_system_tests::{built, kitti_drive};
+
+#[test]
+fn synthetic_recover_prints_a_converging_error() {
+    let exe = built("calib-examples", "example", "synthetic_recover");
+    let out = std::process::Command::new(exe)
+        .args(["1", "10"])
+        .output()
+        .expect("runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    let last = text.lines().last().unwrap_or_default();
+    let err: f64 = last
+        .strip_prefix("final rotation error: ")
+        .and_then(|s| s.split_whitespace().next())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("unexpected last line {last:?}"));
+    assert!(err < 0.5, "final error {err}° (started at 1°)\n{text}");
+}
+
+#[test]
+fn score_profile_peaks_at_the_synthetic_truth() {
+    let exe = built("calib-examples", "example", "score_profile");
+    let out = std::process::Command::new(exe)
+        .args(["synthetic", "3"])
+        .output()
+        .expect("runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    // Fine-map rows of the rotation axes: the peak within one step (0.25°) of the truth.
+    let fine = text.split("fine map").nth(1).expect("fine section");
+    for axis in ["rx", "ry", "rz"] {
+        let line = fine
+            .lines()
+            .find(|l| l.trim_start().starts_with(&format!("{axis}:")))
+            .expect("axis row");
+        let peak: i32 = line
+            .rsplit("peak at ")
+            .next()
+            .and_then(|s| s.split_whitespace().next())
+            .and_then(|s| s.parse().ok())
+            .expect("peak");
+        assert!(
+            peak.abs() <= 1,
+            "{axis} peaks {peak} steps from the truth: {line}"
+        );
+    }
+}
+
+#[test]
+fn score_profile_runs_on_kitti() {
+    let exe = built("calib-examples", "example", "score_profile");
+    let out = std::process::Command::new(exe)
+        .arg(kitti_drive())
+        .arg("2")
+        .output()
+        .expect("runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("fine map"));
+}

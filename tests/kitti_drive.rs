@@ -1,0 +1,40 @@
+//! The estimator on the shared KITTI drive (real data; fails loudly when the data is missing).
+
+use calib_datasets::{Drift, FrameSource};
+use calib_system_tests::{kitti_drive, mean_axis_deg, run};
+
+#[test]
+fn kitti_without_drift_the_published_extrinsic_stays_within_noise() {
+    let source = FrameSource::kitti_raw(&kitti_drive()).expect("KITTI drive opens");
+    let r = run(&source, &Drift::none(), source.len());
+    let worst = r
+        .errors
+        .iter()
+        .map(|e| e.max_axis_deg())
+        .fold(0.0, f64::max);
+    let worst_t = r
+        .errors
+        .iter()
+        .map(|e| e.trans_norm_m())
+        .fold(0.0, f64::max);
+    // Target of the reliability issue: under 0.15° and 2 cm from the truth with no drift.
+    assert!(
+        worst < 0.15 && worst_t < 0.02,
+        "drifted {worst:.3}° / {:.1} cm from the KITTI calibration",
+        worst_t * 100.0
+    );
+}
+
+#[test]
+fn kitti_paper_protocol_is_never_worse_than_doing_nothing() {
+    let source = FrameSource::kitti_raw(&kitti_drive()).expect("KITTI drive opens");
+    let n = source.len();
+    let drift = Drift::paper_protocol(1, n as u64, 1.0, 0.05, 0.5, 10);
+    let r = run(&source, &drift, n);
+    let est = mean_axis_deg(&r.errors, 10);
+    let none = mean_axis_deg(&r.uncorrected, 10);
+    assert!(
+        est <= none,
+        "estimate {est:.3}° is worse than the uncorrected calibration {none:.3}°"
+    );
+}

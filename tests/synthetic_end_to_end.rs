@@ -1,0 +1,98 @@
+//! The estimator on the synthetic street, where the truth is exact.
+
+use calib_core::CalibrationState;
+use calib_core::geometry::{Delta, delta_pose};
+use calib_datasets::{Drift, FrameSource};
+use calib_system_tests::{mean_axis_deg, run};
+
+fn rot(rx: f64, ry: f64, rz: f64) -> calib_core::Pose {
+    delta_pose(&Delta::new(
+        rx.to_radians(),
+        ry.to_radians(),
+        rz.to_radians(),
+        0.0,
+        0.0,
+        0.0,
+    ))
+}
+
+#[test]
+fn a_one_degree_mount_shift_about_every_axis_is_corrected() {
+    let mut finals = Vec::new();
+    for seed in 1..=3u64 {
+        let source = FrameSource::synthetic(seed, 12);
+        let drift = Drift {
+            events: vec![(0, rot(1.0, -1.0, 1.0))],
+        };
+        let r = run(&source, &drift, 12);
+        let last = r.errors.last().expect("frames ran").max_axis_deg();
+        assert!(
+            last < 0.9,
+            "seed {seed}: still {last:.3}° off after 12 frames (started at 1°)"
+        );
+        assert!(
+            r.states.contains(&CalibrationState::Converged),
+            "seed {seed}: never converged"
+        );
+        finals.push(last);
+    }
+    let mean = finals.iter().sum::<f64>() / finals.len() as f64;
+    // Measured: 0.17°, 0.65°, 0.18° (see README). The roll of seed 2 settles in a side optimum.
+    assert!(
+        mean < 0.4,
+        "mean final error {mean:.3}° over seeds (finals {finals:?})"
+    );
+}
+
+#[test]
+fn a_half_degree_jump_mid_run_is_detected_and_corrected() {
+    let source = FrameSource::synthetic(1, 20);
+    let drift = Drift {
+        events: vec![(10, rot(0.5, 0.5, -0.5))],
+    };
+    let r = run(&source, &drift, 20);
+    // Before the jump: calibrated and left alone.
+    assert!(
+        r.errors[..10].iter().all(|e| e.max_axis_deg() < 0.05),
+        "moved before the jump"
+    );
+    // The jump is detected within two frames…
+    assert!(
+        r.states[10..13]
+            .iter()
+            .any(|s| *s == CalibrationState::Correcting),
+        "no miscalibration detected after the jump: {:?}",
+        &r.states[10..13]
+    );
+    // …and corrected within five.
+    let after = r.errors[15..]
+        .iter()
+        .map(|e| e.max_axis_deg())
+        .fold(0.0, f64::max);
+    assert!(
+        after < 0.25,
+        "still {after:.3}° off five frames after the jump"
+    );
+}
+
+#[test]
+fn without_drift_the_published_extrinsic_stays_put() {
+    let source = FrameSource::synthetic(2, 25);
+    let r = run(&source, &Drift::none(), 25);
+    let worst = r
+        .errors
+        .iter()
+        .map(|e| e.max_axis_deg())
+        .fold(0.0, f64::max);
+    let worst_t = r
+        .errors
+        .iter()
+        .map(|e| e.trans_norm_m())
+        .fold(0.0, f64::max);
+    assert!(
+        worst < 0.15 && worst_t < 0.02,
+        "moved {worst:.3}° / {:.1} cm without any drift",
+        worst_t * 100.0
+    );
+    assert!(mean_axis_deg(&r.errors, 0) < 0.05);
+}
