@@ -58,8 +58,8 @@ fn main() -> Result<()> {
     if let Some(v) = env("CALIB_DESKEW") {
         cfg.lidar.deskew = v != 0.0;
     }
-    if let Some(v) = env("CALIB_MIN_RINGS") {
-        cfg.lidar.min_vertical_rings = v as usize;
+    if let Some(v) = env("CALIB_MIN_VSPAN_DEG") {
+        cfg.lidar.min_vertical_span_deg = v as f32;
     }
     let mut est = Estimator::new(cfg, source.intrinsics(), t);
     for j in start..(start + frames).min(source.len()) {

@@ -58,9 +58,7 @@ fn a_half_degree_jump_mid_run_is_detected_and_corrected() {
     );
     // The jump is detected within two frames…
     assert!(
-        r.states[10..13]
-            .iter()
-            .any(|s| *s == CalibrationState::Correcting),
+        r.states[10..13].contains(&CalibrationState::Correcting),
         "no miscalibration detected after the jump: {:?}",
         &r.states[10..13]
     );

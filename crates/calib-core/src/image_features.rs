@@ -282,7 +282,7 @@ impl ImageFeatures {
     ) -> Result<ImageStats, ImageError> {
         self.check(image)?;
         let row_start = row_start.min(self.height.saturating_sub(16));
-        self.to_gray(image);
+        self.fill_gray(image);
         let w = self.width;
         let rows = self.height - row_start;
         if self.cfg.equalize {
@@ -367,7 +367,7 @@ impl ImageFeatures {
         }
     }
 
-    fn to_gray(&mut self, image: &ImageView<'_>) {
+    fn fill_gray(&mut self, image: &ImageView<'_>) {
         let w = self.width;
         for y in 0..self.height {
             let row = &image.data[y * image.stride..];
@@ -553,13 +553,8 @@ mod tests {
         }
         f.distance_transform();
         let want = brute(&f.lines, w, h);
-        for i in 0..w * h {
-            assert!(
-                (f.dist2[i] - want[i]).abs() < 1e-3,
-                "pixel {i}: {} vs {}",
-                f.dist2[i],
-                want[i]
-            );
+        for (i, (got, want)) in f.dist2.iter().zip(&want).enumerate() {
+            assert!((got - want).abs() < 1e-3, "pixel {i}: {got} vs {want}");
         }
     }
 

@@ -58,9 +58,10 @@ pub struct LidarConfig {
     pub rate_hz: f64,
     pub trigger_azimuth: f32,
     pub deskew: bool,
-    /// Filter 2: a vertical line must cover at least this many consecutive rings; a horizontal one at
-    /// most `max_horizontal_rings` rings (a line, not a blob).
-    pub min_vertical_rings: usize,
+    /// Filter 2: a vertical line must cover at least this much elevation (degrees; 4 rings of an
+    /// HDL-64, 2 rings of a 16-ring sensor at the least); a horizontal one at most
+    /// `max_horizontal_rings` rings (a line, not a blob).
+    pub min_vertical_span_deg: f32,
     pub max_horizontal_rings: usize,
     /// Candidates must project at least this far inside the image (pixels, may be negative to keep
     /// points just outside).
@@ -86,7 +87,7 @@ impl Default for LidarConfig {
             rate_hz: 10.0,
             trigger_azimuth: 0.0,
             deskew: true,
-            min_vertical_rings: 4,
+            min_vertical_span_deg: 1.3,
             max_horizontal_rings: 2,
             image_margin_px: -40.0,
         }
@@ -776,8 +777,10 @@ impl LidarFeatures {
                 let rows_spanned = rmax + 1 - rmin;
                 let line_shaped = if side & KIND_V != 0 {
                     // Most rings of the span present: scattered jumps in a mesh fence are not a line.
-                    rows_spanned >= self.cfg.min_vertical_rings
-                        && 3 * self.members.len() >= 2 * rows_spanned
+                    let needed = ((self.cfg.min_vertical_span_deg.to_radians() / self.ring_spacing)
+                        .ceil() as usize)
+                        .max(2);
+                    rows_spanned >= needed && 3 * self.members.len() >= 2 * rows_spanned
                 } else {
                     rows_spanned <= self.cfg.max_horizontal_rings
                 };

@@ -154,6 +154,7 @@ impl Searcher {
     }
 
     /// Scores of neighbours `range` of `center` into `self.scores[range]` (out-of-bounds ones get −∞).
+    #[allow(clippy::too_many_arguments)]
     fn evaluate(
         &mut self,
         frames: &[&WindowFrame],

@@ -114,7 +114,7 @@ impl Drift {
         every: u64,
     ) -> Self {
         let mut rng = SplitMix(seed);
-        let mut sign = || if rng.next() & 1 == 0 { 1.0 } else { -1.0 };
+        let mut sign = || if rng.next_u64() & 1 == 0 { 1.0 } else { -1.0 };
         let r = rot_deg.to_radians();
         let (s0, s1, s2) = (sign(), sign(), sign());
         let mut dir = nalgebra::Vector3::new(0.0, 0.0, 0.0);
@@ -127,7 +127,7 @@ impl Drift {
         let mut f = every;
         while every > 0 && f < frames {
             let s = step_deg.to_radians();
-            let mut sign = || if rng.next() & 1 == 0 { 1.0 } else { -1.0 };
+            let mut sign = || if rng.next_u64() & 1 == 0 { 1.0 } else { -1.0 };
             let step = delta_pose(&Delta::new(
                 sign() * s,
                 sign() * s,
@@ -149,7 +149,7 @@ impl Drift {
 pub struct SplitMix(pub u64);
 
 impl SplitMix {
-    pub fn next(&mut self) -> u64 {
+    pub fn next_u64(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
         let mut z = self.0;
         z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
@@ -158,7 +158,7 @@ impl SplitMix {
     }
     /// Uniform in [0, 1).
     pub fn unit(&mut self) -> f64 {
-        (self.next() >> 11) as f64 / (1u64 << 53) as f64
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
     }
     pub fn range(&mut self, lo: f64, hi: f64) -> f64 {
         lo + (hi - lo) * self.unit()

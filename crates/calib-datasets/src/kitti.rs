@@ -47,7 +47,7 @@ pub fn parse_velodyne_bin(bytes: &[u8]) -> Result<Vec<[f32; 4]>, String> {
     if bytes.is_empty() {
         return Err("empty scan (0 bytes)".into());
     }
-    if bytes.len() % 16 != 0 {
+    if !bytes.len().is_multiple_of(16) {
         return Err(format!(
             "size {} bytes is not a multiple of 16 (4 little-endian f32 per point)",
             bytes.len()

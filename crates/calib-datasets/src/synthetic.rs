@@ -86,7 +86,7 @@ const LANE_Y: f32 = -2.0;
 
 impl SyntheticWorld {
     pub fn new(seed: u64) -> Self {
-        let mut rng = SplitMix(seed ^ 0x5EED_0F_57EE7);
+        let mut rng = SplitMix(seed ^ 0x5EED_5EED_57EE);
         let mut prims = Vec::new();
         let mut push = |shape: Shape, albedo: [f32; 3], texture: Texture| {
             let (x_lo, x_hi) = match shape {

@@ -235,6 +235,7 @@ fn apply_override(cfg: &mut EstimatorConfig, kv: &str) -> Result<()> {
         "grey_enter_fine" => cfg.grey_enter_fine = v as f32,
         "grey_stay_fine" => cfg.grey_stay_fine = v as f32,
         "max_points_per_frame" => cfg.max_points_per_frame = v as usize,
+        "max_moves" => cfg.max_moves = v as usize,
         "fine_trans_step_m" => {
             cfg.fine_steps = Steps {
                 trans: v,
@@ -272,7 +273,8 @@ fn apply_override(cfg: &mut EstimatorConfig, kv: &str) -> Result<()> {
         "deskew" => cfg.lidar.deskew = v != 0.0,
         "equalize" => cfg.image.equalize = v != 0.0,
         "min_jump_m" => cfg.lidar.min_jump_m = v as f32,
-        "min_vertical_rings" => cfg.lidar.min_vertical_rings = v as usize,
+        "max_range_m" => cfg.lidar.max_range_m = v as f32,
+        "min_vertical_span_deg" => cfg.lidar.min_vertical_span_deg = v as f32,
         _ => bail!("--set {kv:?}: unknown key {key}"),
     }
     Ok(())

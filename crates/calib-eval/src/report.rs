@@ -74,6 +74,8 @@ impl Summary {
     pub fn compute(records: &[FrameRecord], skip: usize) -> Self {
         let counted: Vec<&FrameRecord> = records.iter().filter(|r| r.frame >= skip).collect();
         let n = counted.len().max(1) as f64;
+        // Float sums start at −0.0; an empty selection reads better as 0.
+        let n = if counted.is_empty() { f64::INFINITY } else { n };
         let axis_mean = |v: &[f64]| v.iter().map(|x| x.abs()).sum::<f64>() / 3.0;
         let axis_max = |v: &[f64]| v.iter().fold(0.0f64, |a, x| a.max(x.abs()));
         let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
