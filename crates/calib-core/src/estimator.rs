@@ -30,8 +30,10 @@ pub struct EstimatorConfig {
     pub coarse_grid_half: i32,
     pub fine_steps: Steps,
     pub fine_min_steps: Steps,
-    /// Iteration cap: neighbour jumps per frame.
+    /// Iteration caps per frame: neighbour jumps, and candidate poses scored (coarse and fine climbs
+    /// together; this one bounds the frame time).
     pub max_moves: usize,
+    pub max_evaluations: usize,
     /// A point is in the "grey area" when it lands within this many pixels of an image line.
     pub grey_radius_px: f32,
     /// Coarse → fine when the share of points in the grey area reaches this…
@@ -79,6 +81,7 @@ impl Default for EstimatorConfig {
             fine_steps: Steps::deg_m(0.1, 0.02),
             fine_min_steps: Steps::deg_m(0.025, 0.005),
             max_moves: 60,
+            max_evaluations: 1500,
             grey_radius_px: 3.0,
             grey_enter_fine: 0.4,
             grey_stay_fine: 0.3,
@@ -86,7 +89,7 @@ impl Default for EstimatorConfig {
             calibrated_fc: 0.9,
             accept_fc: 0.8,
             gate_z: 6.0,
-            max_points_per_frame: 3000,
+            max_points_per_frame: 2000,
             min_points: 40,
             min_segments: 10,
             max_scan_points: 300_000,
@@ -218,14 +221,7 @@ pub struct Estimator {
     stage: Stage,
     correcting: bool,
     image: ImageFeatures,
-    lidar: LidarFeatures,
-    ndt: Ndt,
-    scans: Vec<StoredScan>,
-    newest_scan: usize,
-    odom: Pose,
-    motion: Pose,
-    last_stamp: Option<f64>,
-    merged: LineCloud,
+    local: LocalMap,
     /// `window + 1` slots: the spare receives the incoming frame, so a featureless frame never evicts a
     /// good one.
     frames: Vec<WindowFrame>,
@@ -257,14 +253,17 @@ impl Estimator {
             .collect();
         Estimator {
             image: ImageFeatures::new(k.width, k.height, cfg.image.clone()),
-            lidar: LidarFeatures::new(cfg.lidar.clone(), cfg.max_scan_points),
-            ndt: Ndt::new(cfg.ndt.clone()),
-            scans,
-            newest_scan: 0,
-            odom: Pose::identity(),
-            motion: Pose::identity(),
-            last_stamp: None,
-            merged: LineCloud::with_capacity(per_scan * cfg.local_map_scans.max(1)),
+            local: LocalMap {
+                lidar: LidarFeatures::new(cfg.lidar.clone(), cfg.max_scan_points),
+                ndt: Ndt::new(cfg.ndt.clone()),
+                scans,
+                newest: 0,
+                odom: Pose::identity(),
+                motion: Pose::identity(),
+                last_stamp: None,
+                merged: LineCloud::with_capacity(per_scan * cfg.local_map_scans.max(1)),
+                max_gap_s: cfg.max_gap_s,
+            },
             frames,
             order: Vec::with_capacity(cfg.window.max(1)),
             spare: 0,
@@ -302,11 +301,11 @@ impl Estimator {
     /// Forget the window and the local map (a seam in the input).
     pub fn reset(&mut self) {
         self.order.clear();
-        for s in &mut self.scans {
+        for s in &mut self.local.scans {
             s.valid = false;
         }
-        self.last_stamp = None;
-        self.ndt.clear_target();
+        self.local.last_stamp = None;
+        self.local.ndt.clear_target();
     }
 
     /// The line points of the newest window frame (for overlays).
@@ -375,35 +374,18 @@ impl Estimator {
         LidarFeatures::validate(scan).map_err(UpdateError::Scan)?;
         self.image.check(image).map_err(UpdateError::Image)?;
         let spare = self.spare;
-        let (img_res, (lidar, local_map)) = {
-            let Estimator {
-                image: imf,
-                frames,
-                lidar,
-                ndt,
-                scans,
-                ..
-            } = self;
-            let WindowFrame { coarse, fine, .. } = &mut frames[spare];
-            let k = self.k;
-            let accepted = self.accepted;
-            let mut local = LocalMapper {
-                lidar,
-                ndt,
-                scans,
-                newest: &mut self.newest_scan,
-                odom: &mut self.odom,
-                motion: &mut self.motion,
-                last_stamp: &mut self.last_stamp,
-                merged: &mut self.merged,
-                max_gap_s: self.cfg.max_gap_s,
-            };
-            let row_start = self.row_start;
-            rayon::join(
-                || imf.process(image, row_start, coarse, fine),
-                || local.ingest(scan, stamp_s, &k, &accepted),
-            )
-        };
+        let (k, accepted, row_start) = (self.k, self.accepted, self.row_start);
+        let Estimator {
+            image: imf,
+            frames,
+            local,
+            ..
+        } = self;
+        let WindowFrame { coarse, fine, .. } = &mut frames[spare];
+        let (img_res, (lidar, local_map)) = rayon::join(
+            || imf.process(image, row_start, coarse, fine),
+            || local.ingest(scan, stamp_s, &k, &accepted),
+        );
         let image = img_res.map_err(UpdateError::Image)?;
         Ok(Prepared {
             image,
@@ -428,20 +410,8 @@ impl Estimator {
         stamp_s: f64,
     ) -> Result<(LidarStats, LocalMapStatus), UpdateError> {
         LidarFeatures::validate(scan).map_err(UpdateError::Scan)?;
-        let k = self.k;
-        let accepted = self.accepted;
-        let mut local = LocalMapper {
-            lidar: &mut self.lidar,
-            ndt: &mut self.ndt,
-            scans: &mut self.scans,
-            newest: &mut self.newest_scan,
-            odom: &mut self.odom,
-            motion: &mut self.motion,
-            last_stamp: &mut self.last_stamp,
-            merged: &mut self.merged,
-            max_gap_s: self.cfg.max_gap_s,
-        };
-        Ok(local.ingest(scan, stamp_s, &k, &accepted))
+        let (k, accepted) = (self.k, self.accepted);
+        Ok(self.local.ingest(scan, stamp_s, &k, &accepted))
     }
 
     /// The search stage on a prepared frame: select its points, push it into the window, detect,
@@ -544,6 +514,7 @@ impl Estimator {
             self.cfg.coarse_steps,
             self.cfg.coarse_min_steps,
             self.cfg.max_moves,
+            self.cfg.max_evaluations,
             &bounds,
         );
         // Coarse ↔ fine on the grey-area share of the newest frame at the coarse result: the share of
@@ -566,23 +537,45 @@ impl Estimator {
         report.stage = stage;
         let mut outcome = coarse;
         if stage == Stage::Fine {
-            let fine = self.searcher.climb(
-                window,
-                &k,
-                &coarse.pose,
-                Stage::Fine,
-                alpha,
-                self.cfg.fine_steps,
-                self.cfg.fine_min_steps,
-                self.cfg.max_moves.saturating_sub(coarse.moves),
-                &bounds,
-            );
-            outcome = crate::search::SearchOutcome {
-                moves: coarse.moves + fine.moves,
-                evaluations: coarse.evaluations + fine.evaluations,
-                start_score: coarse.start_score,
-                ..fine
+            // Rotation first on the thin map (26 neighbours a pass, so the budget buys many passes),
+            // then the paper's full 6-DoF climb over all 728 neighbours from there.
+            let mut moves = coarse.moves;
+            let mut evaluations = coarse.evaluations;
+            let mut pose = coarse.pose;
+            let rotation_only = Steps {
+                trans: 0.0,
+                ..self.cfg.fine_steps
             };
+            let rotation_min = Steps {
+                trans: 0.0,
+                ..self.cfg.fine_min_steps
+            };
+            for (start, min) in [
+                (rotation_only, rotation_min),
+                (self.cfg.fine_steps, self.cfg.fine_min_steps),
+            ] {
+                let fine = self.searcher.climb(
+                    window,
+                    &k,
+                    &pose,
+                    Stage::Fine,
+                    alpha,
+                    start,
+                    min,
+                    self.cfg.max_moves.saturating_sub(moves),
+                    self.cfg.max_evaluations.saturating_sub(evaluations),
+                    &bounds,
+                );
+                moves += fine.moves;
+                evaluations += fine.evaluations;
+                pose = fine.pose;
+                outcome = crate::search::SearchOutcome {
+                    moves,
+                    evaluations,
+                    start_score: coarse.start_score,
+                    ..fine
+                };
+            }
         }
         report.moves = outcome.moves;
         report.evaluations = outcome.evaluations + 2 * crate::search::NEIGHBOURS;
@@ -662,10 +655,11 @@ impl Estimator {
         let frame = &mut self.frames[slot];
         frame.horizontal.clear();
         frame.vertical.clear();
-        let total = self.merged.len().max(1);
+        let merged = &self.local.merged;
+        let total = merged.len().max(1);
         for (src, dst) in [
-            (&self.merged.horizontal, &mut frame.horizontal),
-            (&self.merged.vertical, &mut frame.vertical),
+            (&merged.horizontal, &mut frame.horizontal),
+            (&merged.vertical, &mut frame.vertical),
         ] {
             // Share the cap in proportion to the clouds' sizes.
             let budget = (cap * src.len()).div_ceil(total).max(1);
@@ -680,7 +674,7 @@ impl Estimator {
                 let u = (m[0] * x + m[1] * y + m[2] * z + m[3]) / wz;
                 let v = (m[4] * x + m[5] * y + m[6] * z + m[7]) / wz;
                 if u >= 0.0 && v >= 0.0 && u <= w - 1.0 && v <= h - 1.0 {
-                    dst.push([x, y, z]);
+                    dst.push_weighted([x, y, z], src.w[i]);
                 }
             }
         }
@@ -723,20 +717,21 @@ fn grey_share(
     if n == 0 { 0.0 } else { near as f32 / n as f32 }
 }
 
-/// The LiDAR half of a frame, split out so it can run beside the image half.
-struct LocalMapper<'a> {
-    lidar: &'a mut LidarFeatures,
-    ndt: &'a mut Ndt,
-    scans: &'a mut Vec<StoredScan>,
-    newest: &'a mut usize,
-    odom: &'a mut Pose,
-    motion: &'a mut Pose,
-    last_stamp: &'a mut Option<f64>,
-    merged: &'a mut LineCloud,
+/// The LiDAR half of a frame: features of the current scan plus the previous ones, registered by NDT
+/// (owned apart from the image half so the two run side by side).
+struct LocalMap {
+    lidar: LidarFeatures,
+    ndt: Ndt,
+    scans: Vec<StoredScan>,
+    newest: usize,
+    odom: Pose,
+    motion: Pose,
+    last_stamp: Option<f64>,
+    merged: LineCloud,
     max_gap_s: f64,
 }
 
-impl LocalMapper<'_> {
+impl LocalMap {
     fn ingest(
         &mut self,
         scan: &ScanView<'_>,
@@ -749,13 +744,13 @@ impl LocalMapper<'_> {
             for s in self.scans.iter_mut() {
                 s.valid = false;
             }
-            *self.odom = Pose::identity();
-            *self.motion = Pose::identity();
+            self.odom = Pose::identity();
+            self.motion = Pose::identity();
         }
-        *self.last_stamp = Some(stamp_s);
+        self.last_stamp = Some(stamp_s);
         self.ndt.set_target(scan.points);
-        let slot = (*self.newest + 1) % self.scans.len();
-        *self.newest = slot;
+        let slot = (self.newest + 1) % self.scans.len();
+        self.newest = slot;
         let stats = {
             let s = &mut self.scans[slot];
             let stats = self.lidar.extract(scan, k, t, &mut s.lines);
@@ -764,13 +759,13 @@ impl LocalMapper<'_> {
                 let period = 1.0 / cfg.rate_hz;
                 self.lidar.deskew(
                     &mut s.lines,
-                    self.motion,
+                    &self.motion,
                     period,
                     cfg.rate_hz,
                     cfg.trigger_azimuth,
                 );
             }
-            s.odom = *self.odom;
+            s.odom = self.odom;
             s.valid = true;
             stats
         };
@@ -807,7 +802,7 @@ impl LocalMapper<'_> {
     }
 
     fn register(&mut self, scan: &ScanView<'_>, stamp_s: f64) -> LocalMapStatus {
-        let Some(last) = *self.last_stamp else {
+        let Some(last) = self.last_stamp else {
             return LocalMapStatus::Reset(ResetReason::FirstScan);
         };
         if !self.ndt.has_target() {
@@ -820,15 +815,15 @@ impl LocalMapper<'_> {
         if dt > self.max_gap_s {
             return LocalMapStatus::Reset(ResetReason::TimeGap);
         }
-        match self.ndt.align(scan.points, self.motion) {
+        match self.ndt.align(scan.points, &self.motion) {
             Ok(r) => {
                 let step = r.transform.translation.vector.norm();
                 // 50 m/s or 15° between two scans is not a vehicle: a false optimum.
                 if step > 50.0 * dt || r.transform.rotation.angle() > 15f64.to_radians() {
                     return LocalMapStatus::Reset(ResetReason::Implausible);
                 }
-                *self.motion = r.transform;
-                *self.odom *= r.transform;
+                self.motion = r.transform;
+                self.odom *= r.transform;
                 LocalMapStatus::Registered {
                     scans: 0,
                     match_ratio: r.match_ratio,

@@ -58,6 +58,10 @@ pub struct LidarConfig {
     pub rate_hz: f64,
     pub trigger_azimuth: f32,
     pub deskew: bool,
+    /// Score weight of a line point is `sqrt(jump / full_weight_jump_m)`, capped at 1; 0 weighs all
+    /// points alike (the default: measured on the shared KITTI drive and the synthetic street, 4 m
+    /// gave no gain and 10 m made both worse).
+    pub full_weight_jump_m: f32,
     /// Filter 2: a vertical line must cover at least this much elevation (degrees; 4 rings of an
     /// HDL-64, 2 rings of a 16-ring sensor at the least); a horizontal one at most
     /// `max_horizontal_rings` rings (a line, not a blob).
@@ -87,6 +91,7 @@ impl Default for LidarConfig {
             rate_hz: 10.0,
             trigger_azimuth: 0.0,
             deskew: true,
+            full_weight_jump_m: 0.0,
             min_vertical_span_deg: 1.3,
             max_horizontal_rings: 2,
             image_margin_px: -40.0,
@@ -100,6 +105,10 @@ pub struct PointsSoA {
     pub x: Vec<f32>,
     pub y: Vec<f32>,
     pub z: Vec<f32>,
+    /// Per-point weight in the score (line points: the strength of their depth jump).
+    pub w: Vec<f32>,
+    /// Σ w, the score's normaliser.
+    pub wsum: f32,
 }
 
 impl PointsSoA {
@@ -108,6 +117,8 @@ impl PointsSoA {
             x: Vec::with_capacity(n),
             y: Vec::with_capacity(n),
             z: Vec::with_capacity(n),
+            w: Vec::with_capacity(n),
+            wsum: 0.0,
         }
     }
     pub fn len(&self) -> usize {
@@ -120,16 +131,25 @@ impl PointsSoA {
         self.x.clear();
         self.y.clear();
         self.z.clear();
+        self.w.clear();
+        self.wsum = 0.0;
+    }
+    /// Push with weight 1 unless full; returns whether it was stored.
+    #[inline]
+    pub fn push(&mut self, p: [f32; 3]) -> bool {
+        self.push_weighted(p, 1.0)
     }
     /// Push unless full; returns whether it was stored.
     #[inline]
-    pub fn push(&mut self, p: [f32; 3]) -> bool {
+    pub fn push_weighted(&mut self, p: [f32; 3], w: f32) -> bool {
         if self.x.len() == self.x.capacity() {
             return false;
         }
         self.x.push(p[0]);
         self.y.push(p[1]);
         self.z.push(p[2]);
+        self.w.push(w);
+        self.wsum += w;
         true
     }
     pub fn get(&self, i: usize) -> [f32; 3] {
@@ -145,7 +165,7 @@ impl PointsSoA {
                 m[(1, 0)] * x + m[(1, 1)] * y + m[(1, 2)] * z + m[(1, 3)],
                 m[(2, 0)] * x + m[(2, 1)] * y + m[(2, 2)] * z + m[(2, 3)],
             ];
-            if !self.push(p) {
+            if !self.push_weighted(p, other.w[i]) {
                 return;
             }
         }
@@ -218,6 +238,16 @@ impl std::error::Error for ScanError {}
 const NONE: u32 = u32::MAX;
 const MAX_RINGS: usize = 256;
 const MAX_COLS: usize = 4096;
+
+/// Levinson & Thrun's edge strength, `sqrt(jump)`, relative to a jump of `full` metres and capped at 1:
+/// a trunk in front of a house 20 m behind is a sharper, surer image edge than a bush 40 cm in front
+/// of another.
+fn jump_weight(jump: f32, full: f32) -> f32 {
+    if full <= 0.0 {
+        return 1.0;
+    }
+    (jump.max(0.0) / full).sqrt().clamp(0.2, 1.0)
+}
 
 /// The point at the foreground range half-way (in direction) between a foreground return and the
 /// background return across its jump.
@@ -811,12 +841,18 @@ impl LidarFeatures {
                 for &c in &self.members {
                     let p = pts[self.cell[c as usize] as usize];
                     let bg = self.background[c as usize];
-                    let q = if bg == NONE {
-                        [p[0], p[1], p[2]]
+                    let (q, w) = if bg == NONE {
+                        ([p[0], p[1], p[2]], 1.0)
                     } else {
-                        edge_point(p, pts[bg as usize])
+                        let b = pts[bg as usize];
+                        let jump = (b[0] * b[0] + b[1] * b[1] + b[2] * b[2]).sqrt()
+                            - self.range[c as usize];
+                        (
+                            edge_point(p, b),
+                            jump_weight(jump, self.cfg.full_weight_jump_m),
+                        )
                     };
-                    dst.push(q);
+                    dst.push_weighted(q, w);
                 }
             }
         }

@@ -90,10 +90,14 @@ impl WindowFrame {
     ) -> (f64, f64) {
         let map = self.map(stage);
         let (nh, nv) = (self.horizontal.len(), self.vertical.len());
+        let (sh, sv) = (
+            self.horizontal.wsum.max(1e-6) as f64,
+            self.vertical.wsum.max(1e-6) as f64,
+        );
         let (wh, wv) = match (nh > 0, nv > 0) {
-            (true, true) => (alpha as f64 / nh as f64, (1.0 - alpha) as f64 / nv as f64),
-            (true, false) => (1.0 / nh as f64, 0.0),
-            (false, true) => (0.0, 1.0 / nv as f64),
+            (true, true) => (alpha as f64 / sh, (1.0 - alpha) as f64 / sv),
+            (true, false) => (1.0 / sh, 0.0),
+            (false, true) => (0.0, 1.0 / sv),
             (false, false) => return (0.0, 0.0),
         };
         let (mut gain, mut var) = (0.0f64, 0.0f64);
@@ -102,7 +106,8 @@ impl WindowFrame {
             let n = cloud.len();
             for i in 0..n {
                 let p = [cloud.x[i], cloud.y[i], cloud.z[i]];
-                let d = (sample_point(map, new, p) - sample_point(map, old, p)) as f64;
+                let d = cloud.w[i] as f64
+                    * (sample_point(map, new, p) - sample_point(map, old, p)) as f64;
                 s += d;
                 s2 += d * d;
             }
@@ -170,8 +175,21 @@ fn sample_point(map: &ScoreMap, proj: &Projection, p: [f32; 3]) -> f32 {
 /// Σ M(π(T·p)) over a cloud; the hot loop of the search.
 #[inline]
 pub fn sum_cloud(map: &ScoreMap, cloud: &PointsSoA, proj: &Projection) -> f32 {
+    let m = &proj.m;
     let mut s = 0.0f32;
-    for_each_projection(cloud, proj, |u, v| s += map.sample(u, v));
+    for i in 0..cloud.len() {
+        let (x, y, z) = (cloud.x[i], cloud.y[i], cloud.z[i]);
+        let w = m[8] * x + m[9] * y + m[10] * z + m[11];
+        // Behind or at the camera: no score (and no division blow-up).
+        if w > 0.1 {
+            let inv = 1.0 / w;
+            s += cloud.w[i]
+                * map.sample(
+                    (m[0] * x + m[1] * y + m[2] * z + m[3]) * inv,
+                    (m[4] * x + m[5] * y + m[6] * z + m[7]) * inv,
+                );
+        }
+    }
     s
 }
 

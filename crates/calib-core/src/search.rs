@@ -85,8 +85,6 @@ pub struct Searcher {
     fit_inv: SMatrix<f64, 28, 28>,
     fit_rhs: SVector<f64, 28>,
     features: Vec<[f64; 28]>,
-    /// Move to the best neighbour instead of the first better one.
-    pub steepest: bool,
     grid: Vec<(Pose, f64)>,
 }
 
@@ -133,7 +131,6 @@ impl Searcher {
             fit_inv,
             fit_rhs: SVector::zeros(),
             features,
-            steepest: false,
             grid: Vec::with_capacity(15 * 15 * 15),
         }
     }
@@ -190,8 +187,8 @@ impl Searcher {
     }
 
     /// Hill-climb from `start`: scan the neighbours in order, jump to the first better one and restart
-    /// there; when none is better, halve the steps down to `min_steps`; stop there or after
-    /// `max_moves` jumps.
+    /// there; when none is better, halve the steps down to `min_steps`; stop there, after `max_moves`
+    /// jumps, or after `max_evaluations` candidate poses (the iteration cap that bounds the frame time).
     #[allow(clippy::too_many_arguments)]
     pub fn climb(
         &mut self,
@@ -203,6 +200,7 @@ impl Searcher {
         start_steps: Steps,
         min_steps: Steps,
         max_moves: usize,
+        max_evaluations: usize,
         bounds: &Bounds,
     ) -> SearchOutcome {
         let mut center = *start;
@@ -219,7 +217,7 @@ impl Searcher {
             while moved {
                 moved = false;
                 let mut b = 0;
-                let block = if self.steepest { NEIGHBOURS } else { BLOCK };
+                let block = BLOCK;
                 while b < NEIGHBOURS {
                     let end = (b + block).min(NEIGHBOURS);
                     self.evaluate(
@@ -232,16 +230,13 @@ impl Searcher {
                         alpha,
                         Some(bounds),
                     );
-                    evaluations += end - b;
-                    // NaN (frozen) never compares greater.
-                    let pick = if self.steepest {
-                        (b..end)
-                            .filter(|&i| self.scores[i] > best + eps)
-                            .max_by(|&i, &j| self.scores[i].total_cmp(&self.scores[j]))
-                    } else {
-                        (b..end).find(|&i| self.scores[i] > best + eps)
-                    };
-                    if let Some(i) = pick {
+                    // Frozen (NaN) neighbours cost nothing and never compare greater.
+                    evaluations += (b..end).filter(|&i| !self.scores[i].is_nan()).count();
+                    if evaluations >= max_evaluations {
+                        capped = true;
+                        break 'levels;
+                    }
+                    if let Some(i) = (b..end).find(|&i| self.scores[i] > best + eps) {
                         center = self.poses[i];
                         best = self.scores[i];
                         moves += 1;

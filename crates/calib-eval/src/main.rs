@@ -144,7 +144,7 @@ fn run(args: Args) -> Result<()> {
         let err = PoseError::between(&rep.extrinsic, &truth);
         let before = PoseError::between(&t_calib, &truth);
         eprintln!(
-            "frame {f:4} {:>12} {:>11} {:>6} grey {:.2} conf {:.2}->{:.2} err rot [{:+.3} {:+.3} {:+.3}]° trans {:.1} cm | {:4} h {:4} v pts, {:3} segs, {} moves, {:.0} ms",
+            "frame {f:4} {:>12} {:>11} {:>6} grey {:.2} conf {:.2}->{:.2} err rot [{:+.3} {:+.3} {:+.3}]° trans {:.1} cm | {:4} h {:4} v pts, {:3} segs, {} moves, {} evals, {:.0} ms",
             frame.source,
             rep.state.name(),
             rep.stage.name(),
@@ -159,6 +159,7 @@ fn run(args: Args) -> Result<()> {
             rep.points_v,
             rep.image.segments_kept,
             rep.moves,
+            rep.evaluations,
             update_ms
         );
         tracing::debug!(frame = f, local_map = ?rep.local_map, lidar = ?rep.lidar, "frame detail");
@@ -236,6 +237,7 @@ fn apply_override(cfg: &mut EstimatorConfig, kv: &str) -> Result<()> {
         "grey_stay_fine" => cfg.grey_stay_fine = v as f32,
         "max_points_per_frame" => cfg.max_points_per_frame = v as usize,
         "max_moves" => cfg.max_moves = v as usize,
+        "max_evaluations" => cfg.max_evaluations = v as usize,
         "fine_trans_step_m" => {
             cfg.fine_steps = Steps {
                 trans: v,
@@ -273,6 +275,7 @@ fn apply_override(cfg: &mut EstimatorConfig, kv: &str) -> Result<()> {
         "deskew" => cfg.lidar.deskew = v != 0.0,
         "equalize" => cfg.image.equalize = v != 0.0,
         "min_jump_m" => cfg.lidar.min_jump_m = v as f32,
+        "full_weight_jump_m" => cfg.lidar.full_weight_jump_m = v as f32,
         "max_range_m" => cfg.lidar.max_range_m = v as f32,
         "min_vertical_span_deg" => cfg.lidar.min_vertical_span_deg = v as f32,
         _ => bail!("--set {kv:?}: unknown key {key}"),
