@@ -88,7 +88,7 @@ impl Default for EstimatorConfig {
             detection_steps: Steps::deg_m(0.2, 0.0),
             calibrated_fc: 0.9,
             accept_fc: 0.8,
-            gate_z: 6.0,
+            gate_z: 10.0,
             max_points_per_frame: 2000,
             min_points: 40,
             min_segments: 10,
