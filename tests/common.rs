@@ -46,6 +46,27 @@ pub fn run(source: &FrameSource, drift: &Drift, frames: usize) -> Run {
     out
 }
 
+/// Largest per-axis rotation error (degrees) and largest translation error (metres) over a run.
+pub fn worst(errors: &[PoseError]) -> (f64, f64) {
+    errors.iter().fold((0.0, 0.0), |(r, t), e| {
+        (r.max(e.max_axis_deg()), t.max(e.trans_norm_m()))
+    })
+}
+
+/// Run a built example with `args`; its standard output, after asserting it succeeded.
+pub fn run_example(name: &str, args: &[&std::ffi::OsStr]) -> String {
+    let out = std::process::Command::new(built("calib-examples", "example", name))
+        .args(args)
+        .output()
+        .expect("example runs");
+    assert!(
+        out.status.success(),
+        "{name} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
 /// Mean over frames `skip..` of the mean absolute per-axis rotation error (degrees).
 pub fn mean_axis_deg(errors: &[PoseError], skip: usize) -> f64 {
     let e = &errors[skip.min(errors.len())..];

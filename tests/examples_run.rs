@@ -1,20 +1,12 @@
 //! Every example is also an end-to-end test: run it as a process and check what it prints.
 
-use calib_system_tests::{built, kitti_drive};
+use std::ffi::OsStr;
+
+use calib_system_tests::{kitti_drive, run_example};
 
 #[test]
 fn synthetic_recover_prints_a_converging_error() {
-    let exe = built("calib-examples", "example", "synthetic_recover");
-    let out = std::process::Command::new(exe)
-        .args(["1", "10"])
-        .output()
-        .expect("runs");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let text = String::from_utf8_lossy(&out.stdout);
+    let text = run_example("synthetic_recover", &[OsStr::new("1"), OsStr::new("10")]);
     let last = text.lines().last().unwrap_or_default();
     let err: f64 = last
         .strip_prefix("final rotation error: ")
@@ -26,17 +18,7 @@ fn synthetic_recover_prints_a_converging_error() {
 
 #[test]
 fn score_profile_peaks_at_the_synthetic_truth() {
-    let exe = built("calib-examples", "example", "score_profile");
-    let out = std::process::Command::new(exe)
-        .args(["synthetic", "3"])
-        .output()
-        .expect("runs");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let text = String::from_utf8_lossy(&out.stdout);
+    let text = run_example("score_profile", &[OsStr::new("synthetic"), OsStr::new("3")]);
     // Fine-map rows of the rotation axes: the peak within one step (0.25°) of the truth.
     let fine = text.split("fine map").nth(1).expect("fine section");
     for axis in ["rx", "ry", "rz"] {
@@ -59,16 +41,7 @@ fn score_profile_peaks_at_the_synthetic_truth() {
 
 #[test]
 fn score_profile_runs_on_kitti() {
-    let exe = built("calib-examples", "example", "score_profile");
-    let out = std::process::Command::new(exe)
-        .arg(kitti_drive())
-        .arg("2")
-        .output()
-        .expect("runs");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert!(String::from_utf8_lossy(&out.stdout).contains("fine map"));
+    let drive = kitti_drive();
+    let text = run_example("score_profile", &[drive.as_os_str(), OsStr::new("2")]);
+    assert!(text.contains("fine map"), "{text}");
 }

@@ -1,22 +1,13 @@
 //! The estimator on the shared KITTI drive (real data; fails loudly when the data is missing).
 
 use calib_datasets::{Drift, FrameSource};
-use calib_system_tests::{kitti_drive, mean_axis_deg, run};
+use calib_system_tests::{kitti_drive, mean_axis_deg, run, worst};
 
 #[test]
 fn kitti_without_drift_the_published_extrinsic_stays_within_noise() {
     let source = FrameSource::kitti_raw(&kitti_drive()).expect("KITTI drive opens");
     let r = run(&source, &Drift::none(), source.len());
-    let worst = r
-        .errors
-        .iter()
-        .map(|e| e.max_axis_deg())
-        .fold(0.0, f64::max);
-    let worst_t = r
-        .errors
-        .iter()
-        .map(|e| e.trans_norm_m())
-        .fold(0.0, f64::max);
+    let (worst, worst_t) = worst(&r.errors);
     // Target of the reliability issue: under 0.15° and 2 cm from the truth with no drift.
     assert!(
         worst < 0.15 && worst_t < 0.02,

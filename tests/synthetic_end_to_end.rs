@@ -3,7 +3,7 @@
 use calib_core::CalibrationState;
 use calib_core::geometry::{Delta, delta_pose};
 use calib_datasets::{Drift, FrameSource};
-use calib_system_tests::{mean_axis_deg, run};
+use calib_system_tests::{mean_axis_deg, run, worst};
 
 fn rot(rx: f64, ry: f64, rz: f64) -> calib_core::Pose {
     delta_pose(&Delta::new(
@@ -77,16 +77,7 @@ fn a_half_degree_jump_mid_run_is_detected_and_corrected() {
 fn without_drift_the_published_extrinsic_stays_put() {
     let source = FrameSource::synthetic(2, 25);
     let r = run(&source, &Drift::none(), 25);
-    let worst = r
-        .errors
-        .iter()
-        .map(|e| e.max_axis_deg())
-        .fold(0.0, f64::max);
-    let worst_t = r
-        .errors
-        .iter()
-        .map(|e| e.trans_norm_m())
-        .fold(0.0, f64::max);
+    let (worst, worst_t) = worst(&r.errors);
     assert!(
         worst < 0.15 && worst_t < 0.02,
         "moved {worst:.3}° / {:.1} cm without any drift",

@@ -218,7 +218,6 @@ fn apply_override(cfg: &mut EstimatorConfig, kv: &str) -> Result<()> {
     let v: f64 = value
         .parse()
         .with_context(|| format!("--set {kv:?}: value is not a number"))?;
-    use calib_core::search::Steps;
     match key {
         "alpha" => cfg.alpha = v as f32,
         "window" => cfg.window = v as usize,
@@ -238,42 +237,15 @@ fn apply_override(cfg: &mut EstimatorConfig, kv: &str) -> Result<()> {
         "max_points_per_frame" => cfg.max_points_per_frame = v as usize,
         "max_moves" => cfg.max_moves = v as usize,
         "max_evaluations" => cfg.max_evaluations = v as usize,
-        "fine_trans_step_m" => {
-            cfg.fine_steps = Steps {
-                trans: v,
-                ..cfg.fine_steps
-            };
-            cfg.fine_min_steps = Steps {
-                trans: v / 4.0,
-                ..cfg.fine_min_steps
-            };
-        }
+        // The start step, with the smallest step a quarter of it.
+        "fine_trans_step_m" => (cfg.fine_steps.trans, cfg.fine_min_steps.trans) = (v, v / 4.0),
         "fine_rot_step_deg" => {
-            cfg.fine_steps = Steps {
-                rot: v.to_radians(),
-                ..cfg.fine_steps
-            };
-            cfg.fine_min_steps = Steps {
-                rot: v.to_radians() / 4.0,
-                ..cfg.fine_min_steps
-            };
+            (cfg.fine_steps.rot, cfg.fine_min_steps.rot) = (v.to_radians(), v.to_radians() / 4.0)
         }
         "coarse_rot_step_deg" => {
-            cfg.coarse_steps = Steps {
-                rot: v.to_radians(),
-                ..cfg.coarse_steps
-            };
-            cfg.coarse_min_steps = Steps {
-                rot: v.to_radians() / 4.0,
-                ..cfg.coarse_min_steps
-            };
+            (cfg.coarse_steps.rot, cfg.coarse_min_steps.rot) =
+                (v.to_radians(), v.to_radians() / 4.0)
         }
-        "max_update_deg" => cfg.max_update_deg = v,
-        "max_offset_deg" => cfg.max_offset_deg = v,
-        "coarse_grid_step_deg" => cfg.coarse_grid_step_deg = v,
-        "coarse_grid_half" => cfg.coarse_grid_half = v as i32,
-        "deskew" => cfg.lidar.deskew = v != 0.0,
-        "equalize" => cfg.image.equalize = v != 0.0,
         "min_jump_m" => cfg.lidar.min_jump_m = v as f32,
         "full_weight_jump_m" => cfg.lidar.full_weight_jump_m = v as f32,
         "max_range_m" => cfg.lidar.max_range_m = v as f32,
