@@ -329,15 +329,14 @@ impl Estimator {
         let &i = self.order.last()?;
         let f = &self.frames[i];
         let p = Projection::new(&self.k, t);
-        let map = f.map(stage);
-        let mean = |c: &PointsSoA| {
+        let mean = |c: &PointsSoA, vertical: bool| {
             if c.is_empty() {
                 0.0
             } else {
-                crate::score::sum_cloud(map, c, &p) / c.len() as f32
+                crate::score::sum_cloud(f.map(stage, vertical), c, &p) / c.wsum.max(1e-6)
             }
         };
-        Some((mean(&f.horizontal), mean(&f.vertical)))
+        Some((mean(&f.horizontal, false), mean(&f.vertical, true)))
     }
 
     /// Squared distance (px²) of every pixel of the last image to its nearest kept line.
@@ -381,9 +380,9 @@ impl Estimator {
             local,
             ..
         } = self;
-        let WindowFrame { coarse, fine, .. } = &mut frames[spare];
+        let maps = &mut frames[spare].maps;
         let (img_res, (lidar, local_map)) = rayon::join(
-            || imf.process(image, row_start, coarse, fine),
+            || imf.process(image, row_start, maps),
             || local.ingest(scan, stamp_s, &k, &accepted),
         );
         let image = img_res.map_err(UpdateError::Image)?;
@@ -397,9 +396,9 @@ impl Estimator {
     /// The image stage alone (for per-stage timing); pair it with [`Estimator::prepare_lidar`].
     pub fn prepare_image(&mut self, image: &ImageView<'_>) -> Result<ImageStats, UpdateError> {
         let spare = self.spare;
-        let WindowFrame { coarse, fine, .. } = &mut self.frames[spare];
+        let maps = &mut self.frames[spare].maps;
         self.image
-            .process(image, self.row_start, coarse, fine)
+            .process(image, self.row_start, maps)
             .map_err(UpdateError::Image)
     }
 
