@@ -204,15 +204,16 @@ pub struct ImageFeatures {
     integral: Vec<f64>,
 }
 
-/// lsdetect subsamples by truncation (small pixel `x` reads original pixel `floor(x / scale)`) but
-/// reports `x / scale`: its coordinates sit on average `mean(frac(x / scale))` pixels right of and below
-/// the image content. A 0.3 px bias is 0.025° at KITTI's focal length, a fifth of the accuracy target.
+/// lsdetect subsamples by truncation (small pixel `x` reads original pixel `floor(x / scale)`) and
+/// reports `x / scale`, so its coordinates sit right of and below the image content. Measured on exact
+/// step edges (`segments_sit_on_the_edges`), the bias is half the mean truncation, `mean(frac(x /
+/// scale)) / 2` (0.19 px at scale 0.8, 0.17 px at 0.6): the pre-blur spreads the truncation.
 fn lsd_subsample_offset(scale: f64) -> f64 {
     if scale >= 1.0 {
         return 0.0;
     }
     let n = 4000;
-    (0..n).map(|x| (x as f64 / scale).fract()).sum::<f64>() / n as f64
+    0.5 * (0..n).map(|x| (x as f64 / scale).fract()).sum::<f64>() / n as f64
 }
 
 /// Line-image bits: a segment is horizontal-ish when it runs closer to the image rows than to the
@@ -668,5 +669,62 @@ mod tests {
             f.process(&v, 0, &mut maps),
             Err(ImageError::SizeMismatch { .. })
         ));
+    }
+}
+
+#[cfg(test)]
+mod lsd_position {
+    use super::*;
+
+    /// The kept segments of a bright rectangle's sides sit on the sides, to a tenth of a pixel, at any
+    /// LSD scale: a constant offset here is a constant extrinsic bias.
+    #[test]
+    fn segments_sit_on_the_edges() {
+        let (w, h) = (240u32, 160u32);
+        let mut img = vec![40u8; (w * h) as usize];
+        for y in 40..120 {
+            for x in 60..180 {
+                img[(y * w + x) as usize] = 210;
+            }
+        }
+        for scale in [1.0, 0.8, 0.6] {
+            let cfg = ImageConfig {
+                lsd_scale: scale,
+                equalize: false,
+                ..ImageConfig::default()
+            };
+            let mut f = ImageFeatures::new(w, h, cfg);
+            let mut maps = MapSet::new(w as usize, h as usize);
+            let view = ImageView {
+                width: w,
+                height: h,
+                stride: w as usize,
+                format: PixelFormat::Gray8,
+                data: &img,
+            };
+            f.process(&view, 0, &mut maps).expect("valid image");
+            let vertical: Vec<f32> = f
+                .segments()
+                .iter()
+                .filter(|s| (s[2] - s[0]).abs() < 1.0)
+                .map(|s| 0.5 * (s[0] + s[2]))
+                .collect();
+            let horizontal: Vec<f32> = f
+                .segments()
+                .iter()
+                .filter(|s| (s[3] - s[1]).abs() < 1.0)
+                .map(|s| 0.5 * (s[1] + s[3]))
+                .collect();
+            eprintln!("scale {scale}: vertical x {vertical:?}, horizontal y {horizontal:?}");
+            for (found, edges) in [(&vertical, [59.5f32, 179.5]), (&horizontal, [39.5, 119.5])] {
+                for e in edges {
+                    let best = found.iter().map(|x| (x - e).abs()).fold(f32::MAX, f32::min);
+                    assert!(
+                        best < 0.1,
+                        "scale {scale}: nearest segment {best:.2} px from the edge at {e}"
+                    );
+                }
+            }
+        }
     }
 }
