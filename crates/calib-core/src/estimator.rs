@@ -329,14 +329,15 @@ impl Estimator {
         let &i = self.order.last()?;
         let f = &self.frames[i];
         let p = Projection::new(&self.k, t);
-        let mean = |c: &PointsSoA, vertical: bool| {
+        let map = f.map(stage);
+        let mean = |c: &PointsSoA| {
             if c.is_empty() {
                 0.0
             } else {
-                crate::score::sum_cloud(f.map(stage, vertical), c, &p) / c.wsum.max(1e-6)
+                crate::score::sum_cloud(map, c, &p) / c.len() as f32
             }
         };
-        Some((mean(&f.horizontal, false), mean(&f.vertical, true)))
+        Some((mean(&f.horizontal), mean(&f.vertical)))
     }
 
     /// Squared distance (px²) of every pixel of the last image to its nearest kept line.
@@ -380,9 +381,9 @@ impl Estimator {
             local,
             ..
         } = self;
-        let maps = &mut frames[spare].maps;
+        let WindowFrame { coarse, fine, .. } = &mut frames[spare];
         let (img_res, (lidar, local_map)) = rayon::join(
-            || imf.process(image, row_start, maps),
+            || imf.process(image, row_start, coarse, fine),
             || local.ingest(scan, stamp_s, &k, &accepted),
         );
         let image = img_res.map_err(UpdateError::Image)?;
@@ -396,9 +397,9 @@ impl Estimator {
     /// The image stage alone (for per-stage timing); pair it with [`Estimator::prepare_lidar`].
     pub fn prepare_image(&mut self, image: &ImageView<'_>) -> Result<ImageStats, UpdateError> {
         let spare = self.spare;
-        let maps = &mut self.frames[spare].maps;
+        let WindowFrame { coarse, fine, .. } = &mut self.frames[spare];
         self.image
-            .process(image, self.row_start, maps)
+            .process(image, self.row_start, coarse, fine)
             .map_err(UpdateError::Image)
     }
 

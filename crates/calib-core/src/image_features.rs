@@ -152,29 +152,6 @@ impl ScoreMap {
     }
 }
 
-/// The maps of one image: coarse and fine, each for horizontal-ish and vertical-ish image lines
-/// (horizontal LiDAR line points are scored on the first, vertical ones on the second: a pole's side
-/// must meet a vertical image line, and the road's horizontal shadow edges cannot attract it).
-#[derive(Clone, Debug)]
-pub struct MapSet {
-    pub coarse_h: ScoreMap,
-    pub coarse_v: ScoreMap,
-    pub fine_h: ScoreMap,
-    pub fine_v: ScoreMap,
-}
-
-impl MapSet {
-    pub fn new(width: usize, height: usize) -> Self {
-        let m = || ScoreMap::new(width, height);
-        MapSet {
-            coarse_h: m(),
-            coarse_v: m(),
-            fine_h: m(),
-            fine_v: m(),
-        }
-    }
-}
-
 /// Statistics of one processed image.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct ImageStats {
@@ -191,7 +168,6 @@ pub struct ImageFeatures {
     height: usize,
     gray: Vec<u8>,
     lines: Vec<u8>,
-    dt_scratch: Vec<f32>,
     dist2: Vec<f32>,
     col_buf: Vec<f32>,
     env_v: Vec<usize>,
@@ -216,11 +192,6 @@ fn lsd_subsample_offset(scale: f64) -> f64 {
     0.5 * (0..n).map(|x| (x as f64 / scale).fract()).sum::<f64>() / n as f64
 }
 
-/// Line-image bits: a segment is horizontal-ish when it runs closer to the image rows than to the
-/// columns.
-const LINE_H: u8 = 1;
-const LINE_V: u8 = 2;
-
 /// Distances beyond this (pixels) map to 0 on both maps: `exp(-160/12) < 2e-6`.
 const LUT_MAX_PX: usize = 160;
 
@@ -242,7 +213,6 @@ impl ImageFeatures {
             height: h,
             gray: vec![0; w * h],
             lines: vec![0; w * h],
-            dt_scratch: vec![0.0; w * h],
             dist2: vec![0.0; w * h],
             col_buf: vec![0.0; n],
             env_v: vec![0; n],
@@ -270,8 +240,7 @@ impl ImageFeatures {
         &self.gray
     }
 
-    /// Squared distance (px²) of every pixel to the nearest line pixel of any orientation, for the
-    /// last image.
+    /// Squared distance (px²) of every pixel to the nearest line pixel, for the last image.
     pub fn dist2(&self) -> &[f32] {
         &self.dist2
     }
@@ -302,14 +271,15 @@ impl ImageFeatures {
         Ok(())
     }
 
-    /// Process one image into its maps (each sized `width × height`). Rows above `row_start` get no
-    /// lines: no LiDAR point lands there (above the top ring), and LSD, the most expensive step, then
-    /// skips them.
+    /// Process one image into the two maps (both sized `width × height`). Rows above `row_start`
+    /// are left blank (0 on both maps): no LiDAR point lands there (above the top ring), and LSD, the
+    /// most expensive step, then skips them.
     pub fn process(
         &mut self,
         image: &ImageView<'_>,
         row_start: usize,
-        maps: &mut MapSet,
+        coarse: &mut ScoreMap,
+        fine: &mut ScoreMap,
     ) -> Result<ImageStats, ImageError> {
         self.check(image)?;
         let row_start = row_start.min(self.height.saturating_sub(16));
@@ -346,35 +316,23 @@ impl ImageFeatures {
             ]);
         }
         let line_pixels = self.render_lines();
+        self.distance_transform();
+        for (i, &d2) in self.dist2.iter().enumerate() {
+            let k = d2 as usize;
+            let (c, f) = if k < self.coarse_lut.len() {
+                (self.coarse_lut[k], self.fine_lut[k])
+            } else {
+                (0.0, 0.0)
+            };
+            coarse.data[i] = c;
+            fine.data[i] = f;
+        }
         let (rc, rf) = (
             self.cfg.coarse_contrast_radius_px,
             self.cfg.fine_contrast_radius_px,
         );
-        for (bit, coarse, fine) in [
-            (LINE_H, &mut maps.coarse_h, &mut maps.fine_h),
-            (LINE_V, &mut maps.coarse_v, &mut maps.fine_v),
-        ] {
-            self.distance_transform(bit);
-            for (i, &d2) in self.dt_scratch.iter().enumerate() {
-                let k = d2 as usize;
-                let (c, f) = if k < self.coarse_lut.len() {
-                    (self.coarse_lut[k], self.fine_lut[k])
-                } else {
-                    (0.0, 0.0)
-                };
-                coarse.data[i] = c;
-                fine.data[i] = f;
-            }
-            self.subtract_local_mean(&mut coarse.data, rc);
-            self.subtract_local_mean(&mut fine.data, rf);
-            if bit == LINE_H {
-                self.dist2.copy_from_slice(&self.dt_scratch);
-            } else {
-                for (a, &d) in self.dist2.iter_mut().zip(&self.dt_scratch) {
-                    *a = a.min(d);
-                }
-            }
-        }
+        self.subtract_local_mean(&mut coarse.data, rc);
+        self.subtract_local_mean(&mut fine.data, rf);
         Ok(ImageStats {
             segments_detected: found.len(),
             segments_kept: self.segments.len(),
@@ -435,7 +393,6 @@ impl ImageFeatures {
         let mut count = 0;
         for s in &self.segments {
             let (dx, dy) = (s[2] - s[0], s[3] - s[1]);
-            let bit = if dx.abs() >= dy.abs() { LINE_H } else { LINE_V };
             let n = ((dx * dx + dy * dy).sqrt() * 2.0).ceil() as usize + 1;
             for i in 0..=n {
                 let t = i as f32 / n as f32;
@@ -444,28 +401,23 @@ impl ImageFeatures {
                 if x >= 0 && y >= 0 && x < w && y < h {
                     let p = &mut self.lines[(y * w + x) as usize];
                     if *p == 0 {
+                        *p = 1;
                         count += 1;
                     }
-                    *p |= bit;
                 }
             }
         }
         count
     }
 
-    /// Exact squared Euclidean distance to the nearest line pixel with orientation `bit`
-    /// (Felzenszwalb & Huttenlocher's lower envelope of parabolas, once along columns and once along
-    /// rows).
-    fn distance_transform(&mut self, bit: u8) {
+    /// Exact squared Euclidean distance to the nearest line pixel (Felzenszwalb & Huttenlocher's
+    /// lower envelope of parabolas, once along columns and once along rows).
+    fn distance_transform(&mut self) {
         let (w, h) = (self.width, self.height);
         let inf = 1e20f32;
         for x in 0..w {
             for y in 0..h {
-                self.col_buf[y] = if self.lines[y * w + x] & bit != 0 {
-                    0.0
-                } else {
-                    inf
-                };
+                self.col_buf[y] = if self.lines[y * w + x] != 0 { 0.0 } else { inf };
             }
             edt_1d(
                 &self.col_buf[..h],
@@ -474,18 +426,18 @@ impl ImageFeatures {
                 &mut self.env_z,
             );
             for y in 0..h {
-                self.dt_scratch[y * w + x] = self.env_out[y];
+                self.dist2[y * w + x] = self.env_out[y];
             }
         }
         for y in 0..h {
-            self.col_buf[..w].copy_from_slice(&self.dt_scratch[y * w..(y + 1) * w]);
+            self.col_buf[..w].copy_from_slice(&self.dist2[y * w..(y + 1) * w]);
             edt_1d(
                 &self.col_buf[..w],
                 &mut self.env_out[..w],
                 &mut self.env_v,
                 &mut self.env_z,
             );
-            self.dt_scratch[y * w..(y + 1) * w].copy_from_slice(&self.env_out[..w]);
+            self.dist2[y * w..(y + 1) * w].copy_from_slice(&self.env_out[..w]);
         }
     }
 }
@@ -600,9 +552,9 @@ mod tests {
             let i = (seed >> 33) as usize % (w * h);
             f.lines[i] = 1;
         }
-        f.distance_transform(LINE_H);
+        f.distance_transform();
         let want = brute(&f.lines, w, h);
-        for (i, (got, want)) in f.dt_scratch.iter().zip(&want).enumerate() {
+        for (i, (got, want)) in f.dist2.iter().zip(&want).enumerate() {
             assert!((got - want).abs() < 1e-3, "pixel {i}: {got} vs {want}");
         }
     }
@@ -618,7 +570,8 @@ mod tests {
             }
         }
         let mut f = ImageFeatures::new(w, h, ImageConfig::default());
-        let mut maps = MapSet::new(w as usize, h as usize);
+        let mut c = ScoreMap::new(w as usize, h as usize);
+        let mut fi = ScoreMap::new(w as usize, h as usize);
         let view = ImageView {
             width: w,
             height: h,
@@ -626,14 +579,8 @@ mod tests {
             format: PixelFormat::Gray8,
             data: &img,
         };
-        let stats = f.process(&view, 0, &mut maps).expect("valid image");
+        let stats = f.process(&view, 0, &mut c, &mut fi).expect("valid image");
         assert!(stats.segments_kept >= 4, "{stats:?}");
-        // The rectangle's left side is a vertical line: it lives on the vertical maps only.
-        let (c, fi) = (&maps.coarse_v, &maps.fine_v);
-        assert!(
-            maps.fine_h.sample(49.5, 60.0) < 0.01,
-            "a vertical edge on the horizontal map"
-        );
         // The edge between x=49 and x=50 sits at x = 49.5.
         let on = fi.sample(49.5, 60.0);
         let off = fi.sample(60.0, 60.0);
@@ -645,7 +592,8 @@ mod tests {
     #[test]
     fn rejects_wrong_size_and_short_buffer() {
         let mut f = ImageFeatures::new(10, 10, ImageConfig::default());
-        let mut maps = MapSet::new(10, 10);
+        let mut c = ScoreMap::new(10, 10);
+        let mut fi = ScoreMap::new(10, 10);
         let buf = vec![0u8; 50];
         let v = ImageView {
             width: 10,
@@ -655,7 +603,7 @@ mod tests {
             data: &buf,
         };
         assert!(matches!(
-            f.process(&v, 0, &mut maps),
+            f.process(&v, 0, &mut c, &mut fi),
             Err(ImageError::BadLayout { .. })
         ));
         let v = ImageView {
@@ -666,7 +614,7 @@ mod tests {
             data: &buf,
         };
         assert!(matches!(
-            f.process(&v, 0, &mut maps),
+            f.process(&v, 0, &mut c, &mut fi),
             Err(ImageError::SizeMismatch { .. })
         ));
     }

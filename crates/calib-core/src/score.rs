@@ -7,7 +7,7 @@
 //! The window score is the sum over the frames.
 
 use crate::geometry::Projection;
-use crate::image_features::{MapSet, ScoreMap};
+use crate::image_features::ScoreMap;
 use crate::lidar_features::PointsSoA;
 
 /// Which map a score reads.
@@ -29,7 +29,8 @@ impl Stage {
 /// One frame of the window: its two maps and its line points (LiDAR frame of that scan).
 #[derive(Clone, Debug)]
 pub struct WindowFrame {
-    pub maps: MapSet,
+    pub coarse: ScoreMap,
+    pub fine: ScoreMap,
     pub horizontal: PointsSoA,
     pub vertical: PointsSoA,
     /// Caller's sequence number of the LiDAR scan.
@@ -39,35 +40,33 @@ pub struct WindowFrame {
 impl WindowFrame {
     pub fn new(width: usize, height: usize, max_points: usize) -> Self {
         WindowFrame {
-            maps: MapSet::new(width, height),
+            coarse: ScoreMap::new(width, height),
+            fine: ScoreMap::new(width, height),
             horizontal: PointsSoA::with_capacity(max_points),
             vertical: PointsSoA::with_capacity(max_points),
             seq: 0,
         }
     }
 
-    /// The map horizontal (`vertical == false`) or vertical line points are scored on.
-    pub fn map(&self, stage: Stage, vertical: bool) -> &ScoreMap {
-        match (stage, vertical) {
-            (Stage::Coarse, false) => &self.maps.coarse_h,
-            (Stage::Coarse, true) => &self.maps.coarse_v,
-            (Stage::Fine, false) => &self.maps.fine_h,
-            (Stage::Fine, true) => &self.maps.fine_v,
+    pub fn map(&self, stage: Stage) -> &ScoreMap {
+        match stage {
+            Stage::Coarse => &self.coarse,
+            Stage::Fine => &self.fine,
         }
     }
 
     /// `S_f` for one projection.
     #[inline]
     pub fn score(&self, proj: &Projection, stage: Stage, alpha: f32) -> f32 {
+        let map = self.map(stage);
         let (nh, nv) = (self.horizontal.len(), self.vertical.len());
         let mh = if nh > 0 {
-            sum_cloud(self.map(stage, false), &self.horizontal, proj)
-                / self.horizontal.wsum.max(1e-6)
+            sum_cloud(map, &self.horizontal, proj) / nh as f32
         } else {
             0.0
         };
         let mv = if nv > 0 {
-            sum_cloud(self.map(stage, true), &self.vertical, proj) / self.vertical.wsum.max(1e-6)
+            sum_cloud(map, &self.vertical, proj) / nv as f32
         } else {
             0.0
         };
@@ -89,6 +88,7 @@ impl WindowFrame {
         stage: Stage,
         alpha: f32,
     ) -> (f64, f64) {
+        let map = self.map(stage);
         let (nh, nv) = (self.horizontal.len(), self.vertical.len());
         let (sh, sv) = (
             self.horizontal.wsum.max(1e-6) as f64,
@@ -101,10 +101,7 @@ impl WindowFrame {
             (false, false) => return (0.0, 0.0),
         };
         let (mut gain, mut var) = (0.0f64, 0.0f64);
-        for (cloud, w, map) in [
-            (&self.horizontal, wh, self.map(stage, false)),
-            (&self.vertical, wv, self.map(stage, true)),
-        ] {
+        for (cloud, w) in [(&self.horizontal, wh), (&self.vertical, wv)] {
             let (mut s, mut s2) = (0.0f64, 0.0f64);
             let n = cloud.len();
             for i in 0..n {
@@ -128,12 +125,10 @@ impl WindowFrame {
     /// Share of the frame's points that project within the "grey area" of `map` (value at least
     /// `level`, i.e. near an image line).
     pub fn grey_share(&self, proj: &Projection, stage: Stage, level: f32) -> f32 {
+        let map = self.map(stage);
         let mut near = 0usize;
         let n = self.horizontal.len() + self.vertical.len();
-        for (cloud, map) in [
-            (&self.horizontal, self.map(stage, false)),
-            (&self.vertical, self.map(stage, true)),
-        ] {
+        for cloud in [&self.horizontal, &self.vertical] {
             for_each_projection(cloud, proj, |u, v| {
                 if map.sample(u, v) >= level {
                     near += 1;
@@ -217,8 +212,8 @@ mod tests {
         for y in 0..100 {
             for x in 0..100 {
                 let d = (x as f32 - 50.0).abs();
-                f.maps.fine_v.data[y * 100 + x] = (-d * d / 8.0).exp();
-                f.maps.coarse_v.data[y * 100 + x] = (-d / 10.0).exp();
+                f.fine.data[y * 100 + x] = (-d * d / 8.0).exp();
+                f.coarse.data[y * 100 + x] = (-d / 10.0).exp();
             }
         }
         for i in 0..10 {
