@@ -2,7 +2,7 @@
 
 use nalgebra::Matrix6;
 
-use crate::geometry::{Intrinsics, Pose, Projection};
+use crate::geometry::{Delta, Intrinsics, Pose, Projection, perturb, pose_delta};
 use crate::image_features::{ImageConfig, ImageError, ImageFeatures, ImageStats, ImageView};
 use crate::lidar_features::{
     LidarConfig, LidarFeatures, LidarStats, LineCloud, PointsSoA, ScanError, ScanView,
@@ -582,29 +582,43 @@ impl Estimator {
 
         let mut published: Neighbourhood = before;
         if outcome.moves > 0 {
-            let old = Projection::new(&k, &self.accepted);
-            let new = Projection::new(&k, &outcome.pose);
             // Better in every frame of the window, each by more than `gate_z` standard errors of its own
             // per-point differences: clutter that one frame happens to prefer does not pass.
             let z = self.cfg.gate_z;
             let full = window.len() >= self.cfg.window.max(1);
-            let beats_every_frame = full
-                && window.iter().all(|f| {
-                    let (gain, se) = f.paired_gain(&new, &old, stage, alpha);
+            let beats = |a: &Pose, b: &Pose| {
+                let (pa, pb) = (Projection::new(&k, a), Projection::new(&k, b));
+                full && window.iter().all(|f| {
+                    let (gain, se) = f.paired_gain(&pa, &pb, stage, alpha);
                     gain > z * se && gain > 0.0
-                });
-            let after = self.searcher.neighbourhood(
-                window,
-                &k,
-                &outcome.pose,
-                stage,
-                alpha,
-                self.cfg.detection_steps,
-            );
-            if beats_every_frame && after.fraction_lower >= self.cfg.accept_fc {
-                self.accepted = outcome.pose;
-                report.updated = true;
-                published = after;
+                })
+            };
+            // The translation part must earn its place on its own: against the same rotation with the
+            // old translation. Translation is weakly observable from image lines, and without this a
+            // rotation correction carries a translation walk along with it.
+            let d = pose_delta(&(outcome.pose * self.accepted.inverse()));
+            let rotation_only =
+                perturb(&self.accepted, &Delta::new(d[0], d[1], d[2], 0.0, 0.0, 0.0));
+            let candidate =
+                if d.fixed_rows::<3>(3).norm() > 0.0 && !beats(&outcome.pose, &rotation_only) {
+                    rotation_only
+                } else {
+                    outcome.pose
+                };
+            if beats(&candidate, &self.accepted) {
+                let after = self.searcher.neighbourhood(
+                    window,
+                    &k,
+                    &candidate,
+                    stage,
+                    alpha,
+                    self.cfg.detection_steps,
+                );
+                if after.fraction_lower >= self.cfg.accept_fc {
+                    self.accepted = candidate;
+                    report.updated = true;
+                    published = after;
+                }
             }
         }
         self.confidence = published.fraction_lower;

@@ -642,7 +642,10 @@ mod lsd_position {
                 ..ImageConfig::default()
             };
             let mut f = ImageFeatures::new(w, h, cfg);
-            let mut maps = MapSet::new(w as usize, h as usize);
+            let (mut c, mut fi) = (
+                ScoreMap::new(w as usize, h as usize),
+                ScoreMap::new(w as usize, h as usize),
+            );
             let view = ImageView {
                 width: w,
                 height: h,
@@ -650,7 +653,7 @@ mod lsd_position {
                 format: PixelFormat::Gray8,
                 data: &img,
             };
-            f.process(&view, 0, &mut maps).expect("valid image");
+            f.process(&view, 0, &mut c, &mut fi).expect("valid image");
             let vertical: Vec<f32> = f
                 .segments()
                 .iter()
