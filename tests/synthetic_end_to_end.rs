@@ -27,7 +27,7 @@ fn a_one_degree_mount_shift_about_every_axis_is_corrected() {
         let r = run(&source, &drift, 12);
         let last = r.errors.last().expect("frames ran").max_axis_deg();
         assert!(
-            last < 0.9,
+            last < 0.3,
             "seed {seed}: still {last:.3}° off after 12 frames (started at 1°)"
         );
         assert!(
@@ -37,9 +37,9 @@ fn a_one_degree_mount_shift_about_every_axis_is_corrected() {
         finals.push(last);
     }
     let mean = finals.iter().sum::<f64>() / finals.len() as f64;
-    // Measured: 0.17°, 0.65°, 0.18° (see README). The roll of seed 2 settles in a side optimum.
+    // Measured: 0.08°, 0.18°, 0.10° (see README).
     assert!(
-        mean < 0.4,
+        mean < 0.2,
         "mean final error {mean:.3}° over seeds (finals {finals:?})"
     );
 }
