@@ -188,6 +188,8 @@ fn main() -> Result<()> {
     // The estimator may have moved; profile around the calibration itself. One row per DoF: the
     // window score at offsets -8..8 steps (0.25° or 2.5 cm), as a share of the best score of the row.
     let names = ["rx", "ry", "rz", "tx", "ty", "tz"];
+    // Offsets in units of 0.25° / 2.5 cm, scaled by CALIB_PROFILE_SCALE (0.2: 0.05° / 5 mm steps).
+    let scale = env("CALIB_PROFILE_SCALE").unwrap_or(1.0);
     for stage in [Stage::Coarse, Stage::Fine] {
         println!(
             "{} map: score / row max at offsets -2°..+2° (0.25° steps) or -20..+20 cm (2.5 cm steps)",
@@ -197,11 +199,12 @@ fn main() -> Result<()> {
             let row: Vec<f64> = (-8i32..=8)
                 .map(|k| {
                     let mut d = Delta::zeros();
-                    d[axis] = if axis < 3 {
-                        (k as f64 * 0.25).to_radians()
-                    } else {
-                        k as f64 * 0.025
-                    };
+                    d[axis] = scale
+                        * if axis < 3 {
+                            (k as f64 * 0.25).to_radians()
+                        } else {
+                            k as f64 * 0.025
+                        };
                     est.window_score(&perturb(&t, &d), stage)
                 })
                 .collect();
