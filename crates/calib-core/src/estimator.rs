@@ -520,11 +520,10 @@ impl Estimator {
         // Coarse ↔ fine on the grey-area share of the newest frame at the coarse result: the share of
         // its points within `grey_radius_px` of an image line (from the newest image's distance
         // transform), with hysteresis.
-        let grey = grey_share(
-            window[n - 1],
+        let grey = window[n - 1].grey_share(
             &Projection::new(&k, &coarse.pose),
             self.image.dist2(),
-            &k,
+            k.width as usize,
             self.cfg.grey_radius_px,
         );
         report.grey_share = grey;
@@ -693,42 +692,6 @@ impl Estimator {
             }
         }
     }
-}
-
-/// Share of a frame's points within `radius` pixels of an image line (points outside the image count
-/// as far).
-fn grey_share(
-    frame: &WindowFrame,
-    p: &Projection,
-    dist2: &[f32],
-    k: &Intrinsics,
-    radius: f32,
-) -> f32 {
-    let (w, h) = (k.width as usize, k.height as usize);
-    let r2 = radius * radius;
-    let n = frame.horizontal.len() + frame.vertical.len();
-    let mut near = 0usize;
-    let m = &p.m;
-    for c in [&frame.horizontal, &frame.vertical] {
-        for i in 0..c.len() {
-            let (x, y, z) = (c.x[i], c.y[i], c.z[i]);
-            let wz = m[8] * x + m[9] * y + m[10] * z + m[11];
-            if wz < 0.1 {
-                continue;
-            }
-            let u = ((m[0] * x + m[1] * y + m[2] * z + m[3]) / wz).round();
-            let v = ((m[4] * x + m[5] * y + m[6] * z + m[7]) / wz).round();
-            if u >= 0.0
-                && v >= 0.0
-                && (u as usize) < w
-                && (v as usize) < h
-                && dist2[v as usize * w + u as usize] <= r2
-            {
-                near += 1;
-            }
-        }
-    }
-    if n == 0 { 0.0 } else { near as f32 / n as f32 }
 }
 
 /// The LiDAR half of a frame: features of the current scan plus the previous ones, registered by NDT

@@ -122,15 +122,23 @@ impl WindowFrame {
         (gain, var.sqrt())
     }
 
-    /// Share of the frame's points that project within the "grey area" of `map` (value at least
-    /// `level`, i.e. near an image line).
-    pub fn grey_share(&self, proj: &Projection, stage: Stage, level: f32) -> f32 {
-        let map = self.map(stage);
-        let mut near = 0usize;
+    /// The paper's "grey area" share: the share of the frame's points that project within `radius`
+    /// pixels of an image line, by the line image's squared distance transform `dist2` (`width` wide);
+    /// points behind the camera or outside the image count as far.
+    pub fn grey_share(&self, proj: &Projection, dist2: &[f32], width: usize, radius: f32) -> f32 {
+        let height = dist2.len() / width.max(1);
+        let r2 = radius * radius;
         let n = self.horizontal.len() + self.vertical.len();
+        let mut near = 0usize;
         for cloud in [&self.horizontal, &self.vertical] {
-            for_each_projection(cloud, proj, |u, v| {
-                if map.sample(u, v) >= level {
+            for_each_projection(cloud, proj, |_, u, v| {
+                let (u, v) = (u.round(), v.round());
+                if u >= 0.0
+                    && v >= 0.0
+                    && (u as usize) < width
+                    && (v as usize) < height
+                    && dist2[v as usize * width + u as usize] <= r2
+                {
                     near += 1;
                 }
             });
@@ -140,7 +148,7 @@ impl WindowFrame {
 }
 
 #[inline(always)]
-fn for_each_projection(cloud: &PointsSoA, proj: &Projection, mut f: impl FnMut(f32, f32)) {
+fn for_each_projection(cloud: &PointsSoA, proj: &Projection, mut f: impl FnMut(usize, f32, f32)) {
     let m = &proj.m;
     for i in 0..cloud.len() {
         let (x, y, z) = (cloud.x[i], cloud.y[i], cloud.z[i]);
@@ -149,6 +157,7 @@ fn for_each_projection(cloud: &PointsSoA, proj: &Projection, mut f: impl FnMut(f
         if w > 0.1 {
             let inv = 1.0 / w;
             f(
+                i,
                 (m[0] * x + m[1] * y + m[2] * z + m[3]) * inv,
                 (m[4] * x + m[5] * y + m[6] * z + m[7]) * inv,
             );
@@ -175,21 +184,8 @@ fn sample_point(map: &ScoreMap, proj: &Projection, p: [f32; 3]) -> f32 {
 /// Σ M(π(T·p)) over a cloud; the hot loop of the search.
 #[inline]
 pub fn sum_cloud(map: &ScoreMap, cloud: &PointsSoA, proj: &Projection) -> f32 {
-    let m = &proj.m;
     let mut s = 0.0f32;
-    for i in 0..cloud.len() {
-        let (x, y, z) = (cloud.x[i], cloud.y[i], cloud.z[i]);
-        let w = m[8] * x + m[9] * y + m[10] * z + m[11];
-        // Behind or at the camera: no score (and no division blow-up).
-        if w > 0.1 {
-            let inv = 1.0 / w;
-            s += cloud.w[i]
-                * map.sample(
-                    (m[0] * x + m[1] * y + m[2] * z + m[3]) * inv,
-                    (m[4] * x + m[5] * y + m[6] * z + m[7]) * inv,
-                );
-        }
-    }
+    for_each_projection(cloud, proj, |i, u, v| s += cloud.w[i] * map.sample(u, v));
     s
 }
 
@@ -248,8 +244,12 @@ mod tests {
     fn grey_share_counts_points_near_lines() {
         let (f, k) = frame_with_line();
         let p = Projection::new(&k, &Pose::identity());
-        assert_eq!(f.grey_share(&p, Stage::Fine, 0.5), 1.0);
+        // Squared distances to the image line at u = 50.
+        let dist2: Vec<f32> = (0..100 * 100)
+            .map(|i| ((i % 100) as f32 - 50.0).powi(2))
+            .collect();
+        assert_eq!(f.grey_share(&p, &dist2, 100, 3.0), 1.0);
         let far = Projection::new(&k, &Pose::translation(0.5, 0.0, 0.0));
-        assert_eq!(f.grey_share(&far, Stage::Fine, 0.5), 0.0);
+        assert_eq!(f.grey_share(&far, &dist2, 100, 3.0), 0.0);
     }
 }

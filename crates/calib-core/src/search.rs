@@ -24,12 +24,6 @@ impl Steps {
             trans: trans_m,
         }
     }
-    fn scaled(&self, f: f64) -> Self {
-        Steps {
-            rot: self.rot * f,
-            trans: self.trans * f,
-        }
-    }
     fn delta(&self, o: &[i8; 6]) -> Delta {
         Delta::new(
             o[0] as f64 * self.rot,
@@ -332,13 +326,6 @@ impl Searcher {
         self.evaluate(frames, k, center, steps, 0..NEIGHBOURS, stage, alpha, None);
         let evaluated = self.scores.iter().filter(|s| !s.is_nan()).count().max(1);
         let lower = self.scores.iter().filter(|&&s| s < c).count();
-        let best = self
-            .scores
-            .iter()
-            .cloned()
-            .filter(|s| !s.is_nan())
-            .fold(f64::NEG_INFINITY, f64::max);
-        let best_index = self.scores.iter().position(|&s| s == best).unwrap_or(0);
         let mut mask = [true; NEIGHBOURS];
         for (e, s) in mask.iter_mut().zip(self.scores.iter_mut()) {
             if s.is_nan() {
@@ -354,8 +341,6 @@ impl Searcher {
         Neighbourhood {
             center_score: c,
             fraction_lower: lower as f64 / evaluated as f64,
-            best_neighbour_score: best,
-            best_neighbour: perturb(center, &steps.delta(&self.offsets[best_index])),
             covariance,
             steps,
         }
@@ -467,8 +452,6 @@ pub struct Neighbourhood {
     pub center_score: f64,
     /// F_c: share of the 728 neighbours scoring lower than the centre.
     pub fraction_lower: f64,
-    pub best_neighbour_score: f64,
-    pub best_neighbour: Pose,
     /// 6×6 covariance of `[rx, ry, rz, tx, ty, tz]` (rad², m²) from the quadratic fit.
     pub covariance: Matrix6<f64>,
     pub steps: Steps,
@@ -487,11 +470,4 @@ fn quad_features(o: &[i8; 6]) -> [f64; 28] {
         }
     }
     f
-}
-
-impl Steps {
-    /// The steps of the next finer level.
-    pub fn halved(&self) -> Self {
-        self.scaled(0.5)
-    }
 }

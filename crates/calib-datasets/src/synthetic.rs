@@ -8,7 +8,7 @@
 
 use calib_core::PixelFormat;
 use calib_core::geometry::{Delta, Intrinsics, Pose, delta_pose};
-use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use rayon::prelude::*;
 
 use crate::drift::SplitMix;
@@ -467,12 +467,6 @@ impl SyntheticWorld {
         }
         best
     }
-
-    /// Points of a scan as the world sees them (for tests): world = LiDAR + sensor position.
-    pub fn to_world(&self, i: usize, p: &[f32; 4]) -> Point3<f32> {
-        let o = self.sensor_position(i);
-        Point3::new(p[0] + o.x, p[1] + o.y, p[2] + o.z)
-    }
 }
 
 fn intersect(
@@ -561,7 +555,7 @@ mod tests {
         let mut checked = 0;
         let mut on_sky = 0;
         for p in &f.scan {
-            let c = w.t_cam_lidar * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+            let c = w.t_cam_lidar * nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
             if c.z < 2.0 {
                 continue;
             }
