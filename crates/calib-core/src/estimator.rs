@@ -101,6 +101,63 @@ impl Default for EstimatorConfig {
     }
 }
 
+/// A tunable name [`EstimatorConfig::set`] does not know.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct UnknownKey(pub String);
+
+impl std::fmt::Display for UnknownKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "unknown tunable {:?}", self.0)
+    }
+}
+
+impl std::error::Error for UnknownKey {}
+
+impl EstimatorConfig {
+    /// Set a tunable by name (command-line `--set` and the daemon's TOML file share these keys).
+    /// Steps set the start step, with the smallest step a quarter of it.
+    pub fn set(&mut self, key: &str, v: f64) -> Result<(), UnknownKey> {
+        match key {
+            "alpha" => self.alpha = v as f32,
+            "window" => self.window = v as usize,
+            "local_map_scans" => self.local_map_scans = v as usize,
+            "gate_z" => self.gate_z = v,
+            "accept_fc" => self.accept_fc = v,
+            "calibrated_fc" => self.calibrated_fc = v,
+            "coarse_tau_px" => self.image.coarse_tau_px = v as f32,
+            "fine_sigma_px" => self.image.fine_sigma_px = v as f32,
+            "fine_contrast_radius_px" => self.image.fine_contrast_radius_px = v as usize,
+            "coarse_contrast_radius_px" => self.image.coarse_contrast_radius_px = v as usize,
+            "min_segment_px" => self.image.min_segment_px = v,
+            "lsd_scale" => self.image.lsd_scale = v,
+            "grey_radius_px" => self.grey_radius_px = v as f32,
+            "grey_enter_fine" => self.grey_enter_fine = v as f32,
+            "grey_stay_fine" => self.grey_stay_fine = v as f32,
+            "max_points_per_frame" => self.max_points_per_frame = v as usize,
+            "max_moves" => self.max_moves = v as usize,
+            "max_evaluations" => self.max_evaluations = v as usize,
+            // The start step, with the smallest step a quarter of it.
+            "fine_trans_step_m" => {
+                (self.fine_steps.trans, self.fine_min_steps.trans) = (v, v / 4.0)
+            }
+            "fine_rot_step_deg" => {
+                (self.fine_steps.rot, self.fine_min_steps.rot) =
+                    (v.to_radians(), v.to_radians() / 4.0)
+            }
+            "coarse_rot_step_deg" => {
+                (self.coarse_steps.rot, self.coarse_min_steps.rot) =
+                    (v.to_radians(), v.to_radians() / 4.0)
+            }
+            "min_jump_m" => self.lidar.min_jump_m = v as f32,
+            "full_weight_jump_m" => self.lidar.full_weight_jump_m = v as f32,
+            "max_range_m" => self.lidar.max_range_m = v as f32,
+            "min_vertical_span_deg" => self.lidar.min_vertical_span_deg = v as f32,
+            _ => return Err(UnknownKey(key.to_string())),
+        }
+        Ok(())
+    }
+}
+
 /// What the estimator says about the calibration after a frame.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum CalibrationState {

@@ -16,7 +16,7 @@ pub mod search;
 
 pub use estimator::{
     CalibrationState, Estimator, EstimatorConfig, FrameReport, LocalMapStatus, Prepared,
-    UpdateError,
+    UnknownKey, UpdateError,
 };
 pub use geometry::{Intrinsics, Pose, PoseError};
 pub use image_features::{ImageView, PixelFormat};

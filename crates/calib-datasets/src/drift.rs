@@ -173,12 +173,37 @@ impl SplitMix {
 
 /// Move LiDAR points so that the true extrinsic becomes `D · T_calib`: `p' = T_calib⁻¹ · D⁻¹ · T_calib · p`.
 pub fn apply_drift(points: &mut [[f32; 4]], t_calib: &Pose, d: &Pose) {
-    let m = (t_calib.inverse() * d.inverse() * t_calib).to_homogeneous();
+    let m = DriftTransform::new(t_calib, d);
     for p in points.iter_mut() {
+        *p = m.apply(*p);
+    }
+}
+
+/// The per-point transform that realises a drift `D` on LiDAR points, `T_calib⁻¹ · D⁻¹ · T_calib`: the
+/// offline evaluator and the replay producer both use it, so they feed identical points.
+#[derive(Clone, Copy, Debug)]
+pub struct DriftTransform {
+    m: nalgebra::Matrix4<f64>,
+}
+
+impl DriftTransform {
+    pub fn new(t_calib: &Pose, d: &Pose) -> Self {
+        DriftTransform {
+            m: (t_calib.inverse() * d.inverse() * t_calib).to_homogeneous(),
+        }
+    }
+
+    /// Transform `x, y, z`; the intensity passes through.
+    #[inline]
+    pub fn apply(&self, p: [f32; 4]) -> [f32; 4] {
+        let m = &self.m;
         let (x, y, z) = (p[0] as f64, p[1] as f64, p[2] as f64);
-        p[0] = (m[(0, 0)] * x + m[(0, 1)] * y + m[(0, 2)] * z + m[(0, 3)]) as f32;
-        p[1] = (m[(1, 0)] * x + m[(1, 1)] * y + m[(1, 2)] * z + m[(1, 3)]) as f32;
-        p[2] = (m[(2, 0)] * x + m[(2, 1)] * y + m[(2, 2)] * z + m[(2, 3)]) as f32;
+        [
+            (m[(0, 0)] * x + m[(0, 1)] * y + m[(0, 2)] * z + m[(0, 3)]) as f32,
+            (m[(1, 0)] * x + m[(1, 1)] * y + m[(1, 2)] * z + m[(1, 3)]) as f32,
+            (m[(2, 0)] * x + m[(2, 1)] * y + m[(2, 2)] * z + m[(2, 3)]) as f32,
+            p[3],
+        ]
     }
 }
 

@@ -6,7 +6,7 @@ pub mod kitti;
 pub mod source;
 pub mod synthetic;
 
-pub use drift::{Drift, apply_drift};
+pub use drift::{Drift, DriftTransform, apply_drift};
 pub use error::ReadError;
 pub use kitti::{Calibration, Image, RawDrive};
 pub use source::{Frame, FrameSource};

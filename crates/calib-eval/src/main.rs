@@ -210,7 +210,7 @@ fn run(args: Args) -> Result<()> {
     Ok(())
 }
 
-/// `--set KEY=VALUE` for the tunables worth sweeping from the command line.
+/// `--set KEY=VALUE`: a tunable of the estimator by name ([`EstimatorConfig::set`]).
 fn apply_override(cfg: &mut EstimatorConfig, kv: &str) -> Result<()> {
     let Some((key, value)) = kv.split_once('=') else {
         bail!("--set {kv:?}: expected KEY=VALUE")
@@ -218,41 +218,8 @@ fn apply_override(cfg: &mut EstimatorConfig, kv: &str) -> Result<()> {
     let v: f64 = value
         .parse()
         .with_context(|| format!("--set {kv:?}: value is not a number"))?;
-    match key {
-        "alpha" => cfg.alpha = v as f32,
-        "window" => cfg.window = v as usize,
-        "local_map_scans" => cfg.local_map_scans = v as usize,
-        "gate_z" => cfg.gate_z = v,
-        "accept_fc" => cfg.accept_fc = v,
-        "calibrated_fc" => cfg.calibrated_fc = v,
-        "coarse_tau_px" => cfg.image.coarse_tau_px = v as f32,
-        "fine_sigma_px" => cfg.image.fine_sigma_px = v as f32,
-        "fine_contrast_radius_px" => cfg.image.fine_contrast_radius_px = v as usize,
-        "coarse_contrast_radius_px" => cfg.image.coarse_contrast_radius_px = v as usize,
-        "min_segment_px" => cfg.image.min_segment_px = v,
-        "lsd_scale" => cfg.image.lsd_scale = v,
-        "grey_radius_px" => cfg.grey_radius_px = v as f32,
-        "grey_enter_fine" => cfg.grey_enter_fine = v as f32,
-        "grey_stay_fine" => cfg.grey_stay_fine = v as f32,
-        "max_points_per_frame" => cfg.max_points_per_frame = v as usize,
-        "max_moves" => cfg.max_moves = v as usize,
-        "max_evaluations" => cfg.max_evaluations = v as usize,
-        // The start step, with the smallest step a quarter of it.
-        "fine_trans_step_m" => (cfg.fine_steps.trans, cfg.fine_min_steps.trans) = (v, v / 4.0),
-        "fine_rot_step_deg" => {
-            (cfg.fine_steps.rot, cfg.fine_min_steps.rot) = (v.to_radians(), v.to_radians() / 4.0)
-        }
-        "coarse_rot_step_deg" => {
-            (cfg.coarse_steps.rot, cfg.coarse_min_steps.rot) =
-                (v.to_radians(), v.to_radians() / 4.0)
-        }
-        "min_jump_m" => cfg.lidar.min_jump_m = v as f32,
-        "full_weight_jump_m" => cfg.lidar.full_weight_jump_m = v as f32,
-        "max_range_m" => cfg.lidar.max_range_m = v as f32,
-        "min_vertical_span_deg" => cfg.lidar.min_vertical_span_deg = v as f32,
-        _ => bail!("--set {kv:?}: unknown key {key}"),
-    }
-    Ok(())
+    cfg.set(key, v)
+        .map_err(|e| anyhow::anyhow!("--set {kv:?}: {e}"))
 }
 
 fn parse_range(s: Option<&str>, len: usize) -> Result<std::ops::Range<usize>> {

@@ -1,0 +1,655 @@
+//! `calibrator-daemon`: consumes camera frames and LiDAR scans from shared memory, runs the line-based
+//! calibration on a worker, and publishes the extrinsic on the extrinsics channel.
+//!
+//! Threads: the main thread waits on a WaitSet (sensor events, a timer), validates headers and pairs
+//! frames by stamp; one worker thread owns the estimator (whose stages use the rayon pool) and the
+//! extrinsics publisher. Between them is a one-job inbox: a newer pair displaces a queued one
+//! (drop-oldest, counted). Samples move to the worker as they are; their payloads are never copied.
+
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use calib_core::geometry::{Intrinsics, pose_from_row_major, pose_to_row_major};
+use calib_core::{CalibrationState, Estimator, EstimatorConfig, ImageView, PixelFormat, Pose};
+use calib_core::{ScanView, UpdateError};
+use calib_ipc::extrinsics::{ExtrinsicsPublisher, frame_name};
+use calib_ipc::sensors::{CameraSample, ScanSample, SensorSubscriber, drain};
+use calib_ipc::services::Opener;
+use calib_ipc::{Prefix, now_ns, validate};
+use calib_msgs::{ALGORITHM_VERSION, CameraInfo, Extrinsics, PIXEL_GRAY8, SCHEMA_VERSION, state};
+use calib_sidecar::config::{DaemonConfig, read_config, read_initial_extrinsic};
+use calib_sidecar::latency::{Counters, Latency, StageTimes};
+use calib_sidecar::pairing::{Inbox, Paired, Pairer, Stamped, Work};
+use calib_sidecar::state::{
+    PersistedState, default_path, read as read_state, write as write_state,
+};
+use clap::Parser;
+use iceoryx2::prelude::*;
+
+#[derive(Parser, Debug)]
+#[command(
+    version,
+    about = "Online LiDAR-camera extrinsic calibration over iceoryx2"
+)]
+struct Args {
+    /// Deployment prefix: isolates service names and iceoryx2's files.
+    #[arg(long, default_value = "calib")]
+    prefix: String,
+    /// Initial extrinsic: a JSON file {"T_cam_lidar": [16 numbers, row-major]} or a KITTI drive folder.
+    /// Used when there is no usable persisted state (or with --reset).
+    #[arg(long)]
+    initial_extrinsic: Option<PathBuf>,
+    /// Persisted state (the last accepted extrinsic, written atomically on every accept, restored at
+    /// start). Default: $XDG_STATE_HOME/calib-sidecar/<prefix>.state, else
+    /// ~/.local/state/calib-sidecar/<prefix>.state.
+    #[arg(long)]
+    state: Option<PathBuf>,
+    /// Ignore the persisted state and start from --initial-extrinsic.
+    #[arg(long)]
+    reset: bool,
+    /// TOML tunables: [daemon] pair_tolerance_ms, input_timeout_ms, parent_frame, child_frame;
+    /// [estimator] the keys of calib-eval --set.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Write per-stage latency percentiles and counters as JSON here on exit.
+    #[arg(long)]
+    latency_report: Option<PathBuf>,
+}
+
+fn main() {
+    calib_sidecar::init_tracing();
+    match run(Args::parse()) {
+        Ok(()) => {}
+        Err(e) => {
+            eprintln!("calibrator-daemon: error: {e:#}");
+            std::process::exit(1);
+        }
+    }
+}
+
+struct Job {
+    camera: CameraSample,
+    scan: ScanSample,
+}
+
+struct Cam(CameraSample);
+struct Scan(ScanSample);
+
+impl Stamped for Cam {
+    fn stamp_ns(&self) -> u64 {
+        self.0.user_header().capture_stamp_ns
+    }
+}
+
+impl Stamped for Scan {
+    fn stamp_ns(&self) -> u64 {
+        self.0.user_header().capture_stamp_ns
+    }
+}
+
+/// Where the daemon starts from, and why.
+fn initial_extrinsic(args: &Args, state_path: &std::path::Path) -> Result<(Pose, u64)> {
+    let fallback = || -> Result<Pose> {
+        match &args.initial_extrinsic {
+            Some(p) => Ok(read_initial_extrinsic(p)?),
+            None => bail!(
+                "no initial extrinsic: give --initial-extrinsic FILE (or a KITTI drive folder), or a valid --state file"
+            ),
+        }
+    };
+    if args.reset {
+        tracing::info!("--reset: ignoring persisted state");
+        return Ok((fallback()?, 0));
+    }
+    match read_state(state_path) {
+        Ok(s) => {
+            let t = pose_from_row_major(&s.t_cam_lidar)
+                .context("persisted state holds no rigid transform")?;
+            tracing::info!(
+                path = %state_path.display(),
+                lidar_sequence = s.lidar_sequence,
+                accepted_updates = s.accepted_updates,
+                "resuming from persisted state"
+            );
+            Ok((t, s.accepted_updates))
+        }
+        Err(e) => {
+            if state_path.exists() {
+                tracing::warn!(
+                    "persisted state unusable ({e}); falling back to --initial-extrinsic"
+                );
+            } else {
+                tracing::info!(path = %state_path.display(), "no persisted state yet");
+            }
+            Ok((fallback()?, 0))
+        }
+    }
+}
+
+fn run(args: Args) -> Result<()> {
+    let prefix = Prefix::new(&args.prefix)?;
+    let (dcfg, ecfg) = match &args.config {
+        Some(p) => read_config(p)?,
+        None => (DaemonConfig::default(), EstimatorConfig::default()),
+    };
+    let state_path = args
+        .state
+        .clone()
+        .unwrap_or_else(|| default_path(prefix.as_str()));
+    let (initial, accepted_before) = initial_extrinsic(&args, &state_path)?;
+
+    let setup = calib_ipc::setup::node(&prefix, "calibrator-daemon")?;
+    let opener = Opener::new(&setup.node, &setup.config, &prefix);
+    let sensors = SensorSubscriber::new(&opener)?;
+    let publisher = ExtrinsicsPublisher::new(&opener)?;
+    tracing::info!(
+        prefix = %prefix,
+        state = %state_path.display(),
+        schema = SCHEMA_VERSION,
+        "calibrator-daemon up; waiting for camera info and frames"
+    );
+
+    let inbox: Arc<Inbox<Job, CameraInfo>> = Arc::new(Inbox::default());
+    let counters = Arc::new(Mutex::new(Counters {
+        accepted_updates: 0,
+        ..Default::default()
+    }));
+    let worker = {
+        let inbox = inbox.clone();
+        let counters = counters.clone();
+        let ctx = WorkerCtx {
+            publisher,
+            ecfg,
+            dcfg: dcfg.clone(),
+            initial,
+            accepted_before,
+            state_path: state_path.clone(),
+            prefix: prefix.to_string(),
+        };
+        std::thread::Builder::new()
+            .name("calib-worker".into())
+            .spawn(move || worker_loop(ctx, &inbox, &counters))
+            .context("starting the worker thread")?
+    };
+
+    let result = main_loop(&setup.node, &sensors, &inbox, &counters, &dcfg);
+    inbox.stop();
+    let latency = worker
+        .join()
+        .map_err(|_| anyhow::anyhow!("the worker thread panicked"))?;
+    let c = *counters
+        .lock()
+        .map_err(|_| anyhow::anyhow!("counters poisoned"))?;
+    tracing::info!(?c, "calibrator-daemon shutting down");
+    if let Some(p) = &args.latency_report {
+        let report = latency.report(c);
+        std::fs::write(p, serde_json::to_string_pretty(&report)?)
+            .with_context(|| format!("writing {}", p.display()))?;
+        tracing::info!(path = %p.display(), "latency report written");
+    }
+    result
+}
+
+fn bump(counters: &Mutex<Counters>, f: impl FnOnce(&mut Counters)) {
+    match counters.lock() {
+        Ok(mut c) => f(&mut c),
+        Err(p) => f(&mut p.into_inner()),
+    }
+}
+
+/// Sequence bookkeeping of one sensor stream.
+#[derive(Default)]
+struct SeqTrack {
+    last: Option<u64>,
+    last_stamp: Option<u64>,
+}
+
+enum SeqVerdict {
+    Next { lost: u64 },
+    Duplicate,
+    Backwards,
+}
+
+impl SeqTrack {
+    fn check(&mut self, seq: u64, stamp: u64) -> SeqVerdict {
+        let v = match self.last {
+            None => SeqVerdict::Next { lost: 0 },
+            Some(l) if seq == l => SeqVerdict::Duplicate,
+            Some(l) if seq < l => SeqVerdict::Backwards,
+            Some(l) => SeqVerdict::Next { lost: seq - l - 1 },
+        };
+        if !matches!(v, SeqVerdict::Duplicate) {
+            self.last = Some(seq);
+            self.last_stamp = Some(stamp);
+        }
+        v
+    }
+}
+
+fn main_loop(
+    node: &Node<calib_ipc::Ipc>,
+    sensors: &SensorSubscriber,
+    inbox: &Inbox<Job, CameraInfo>,
+    counters: &Mutex<Counters>,
+    dcfg: &DaemonConfig,
+) -> Result<()> {
+    let waitset = WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<calib_ipc::Ipc>()
+        .map_err(|e| anyhow::anyhow!("creating the WaitSet: {e:?}"))?;
+    let cam_guard = waitset
+        .attach_notification(&sensors.camera_events)
+        .map_err(|e| anyhow::anyhow!("attaching camera events: {e:?}"))?;
+    let scan_guard = waitset
+        .attach_notification(&sensors.lidar_events)
+        .map_err(|e| anyhow::anyhow!("attaching LiDAR events: {e:?}"))?;
+    let info_guard = waitset
+        .attach_notification(&sensors.info_events)
+        .map_err(|e| anyhow::anyhow!("attaching camera-info events: {e:?}"))?;
+    // Liveness of the input and late camera info are checked on this tick.
+    let tick = waitset
+        .attach_interval(Duration::from_millis(200))
+        .map_err(|e| anyhow::anyhow!("attaching the timer: {e:?}"))?;
+
+    let tol_ns = (dcfg.pair_tolerance_ms * 1e6) as u64;
+    let mut pairer: Pairer<Cam, Scan> = Pairer::new(tol_ns, 2);
+    let mut info: Option<CameraInfo> = None;
+    let mut cam_seq = SeqTrack::default();
+    let mut scan_seq = SeqTrack::default();
+    let mut last_input_ns = now_ns();
+    let mut no_input_signalled = false;
+    let timeout_ns = dcfg.input_timeout_ms * 1_000_000;
+    let mut failure: Option<anyhow::Error> = None;
+
+    let take_info = |info: &mut Option<CameraInfo>| {
+        while let Ok(Some(s)) = sensors.info.receive() {
+            let i = *s.payload();
+            if i.schema_version != SCHEMA_VERSION || i.width == 0 || i.height == 0 {
+                tracing::warn!(
+                    schema = i.schema_version,
+                    width = i.width,
+                    height = i.height,
+                    "camera info refused"
+                );
+                bump(counters, |c| c.rejected += 1);
+                continue;
+            }
+            let changed = info.is_none_or(|o| {
+                (o.width, o.height, o.fx, o.fy, o.cx, o.cy)
+                    != (i.width, i.height, i.fx, i.fy, i.cx, i.cy)
+            });
+            if changed {
+                tracing::info!(width = i.width, height = i.height, fx = i.fx, "camera info");
+                inbox.put_info(i);
+            }
+            *info = Some(i);
+        }
+    };
+
+    let cb = |id: WaitSetAttachmentId<calib_ipc::Ipc>| {
+        if id.has_event_from(&info_guard) {
+            drain(&sensors.info_events);
+        }
+        // Camera info first: it may arrive with the first frames.
+        take_info(&mut info);
+        let died = |d: calib_ipc::sensors::Drained| {
+            if d.notifier_died {
+                tracing::warn!(
+                    "a producer died; cleaning up its resources and holding the extrinsic"
+                );
+                bump(counters, |c| c.producer_deaths_seen += 1);
+                let _ = node.try_cleanup_dead_nodes();
+            }
+        };
+        if id.has_event_from(&cam_guard) {
+            died(drain(&sensors.camera_events));
+        }
+        if id.has_event_from(&scan_guard) {
+            died(drain(&sensors.lidar_events));
+        }
+        let Some(ci) = info else {
+            // Without camera info nothing can be validated: leave the samples queued (the buffer
+            // keeps the newest) until it arrives.
+            if id.has_event_from(&tick) {
+                tracing::debug!("still waiting for camera info");
+            }
+            return CallbackProgression::Continue;
+        };
+        loop {
+            match sensors.camera.receive() {
+                Ok(Some(s)) => {
+                    bump(counters, |c| c.camera_frames_received += 1);
+                    last_input_ns = now_ns();
+                    let h = *s.user_header();
+                    match cam_seq.check(h.sequence, h.capture_stamp_ns) {
+                        SeqVerdict::Duplicate => {
+                            tracing::warn!(seq = h.sequence, "duplicate camera frame dropped");
+                            bump(counters, |c| c.rejected += 1);
+                            continue;
+                        }
+                        SeqVerdict::Backwards => {
+                            tracing::warn!(
+                                seq = h.sequence,
+                                "camera sequence went backwards (producer restarted?)"
+                            );
+                            bump(counters, |c| c.sequence_resets += 1);
+                        }
+                        SeqVerdict::Next { lost } => {
+                            bump(counters, |c| c.lost_in_transport += lost)
+                        }
+                    }
+                    if let Err(e) =
+                        validate::camera_frame(&h, s.payload().len(), (ci.width, ci.height))
+                    {
+                        tracing::warn!(seq = h.sequence, "camera frame dropped: {e}");
+                        bump(counters, |c| c.rejected += 1);
+                        continue;
+                    }
+                    if let Paired::Pair(Cam(camera), Scan(scan)) = pairer.push_camera(Cam(s)) {
+                        queue(inbox, counters, Job { camera, scan });
+                    }
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::warn!("camera receive failed: {e:?}");
+                    break;
+                }
+            }
+        }
+        loop {
+            match sensors.lidar.receive() {
+                Ok(Some(s)) => {
+                    bump(counters, |c| c.scans_received += 1);
+                    last_input_ns = now_ns();
+                    no_input_signalled = false;
+                    let h = *s.user_header();
+                    match scan_seq.check(h.sequence, h.capture_stamp_ns) {
+                        SeqVerdict::Duplicate => {
+                            tracing::warn!(seq = h.sequence, "duplicate LiDAR scan dropped");
+                            bump(counters, |c| c.rejected += 1);
+                            continue;
+                        }
+                        SeqVerdict::Backwards => {
+                            tracing::warn!(
+                                seq = h.sequence,
+                                "LiDAR sequence went backwards (producer restarted?); pending frames dropped"
+                            );
+                            bump(counters, |c| c.sequence_resets += 1);
+                            pairer.clear();
+                        }
+                        SeqVerdict::Next { lost } => {
+                            bump(counters, |c| c.lost_in_transport += lost)
+                        }
+                    }
+                    if let Err(e) = validate::lidar_scan(&h, s.payload()) {
+                        tracing::warn!(seq = h.sequence, "LiDAR scan dropped: {e}");
+                        bump(counters, |c| c.rejected += 1);
+                        continue;
+                    }
+                    if let Paired::Pair(Cam(camera), Scan(scan)) = pairer.push_scan(Scan(s)) {
+                        queue(inbox, counters, Job { camera, scan });
+                    }
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::warn!("LiDAR receive failed: {e:?}");
+                    break;
+                }
+            }
+        }
+        bump(counters, |c| c.unpaired_scans = pairer.unpaired_scans);
+        if id.has_event_from(&tick)
+            && !no_input_signalled
+            && now_ns().saturating_sub(last_input_ns) > timeout_ns
+        {
+            tracing::warn!(
+                timeout_ms = timeout_ns / 1_000_000,
+                "no sensor input; holding the extrinsic"
+            );
+            inbox.signal_no_input();
+            no_input_signalled = true;
+        }
+        CallbackProgression::Continue
+    };
+    if let Err(e) = waitset.wait_and_process(cb) {
+        failure = Some(anyhow::anyhow!("WaitSet failed: {e:?}"));
+    }
+    match failure {
+        Some(e) => Err(e),
+        None => Ok(()),
+    }
+}
+
+fn queue(inbox: &Inbox<Job, CameraInfo>, counters: &Mutex<Counters>, job: Job) {
+    if let Some(old) = inbox.put(job) {
+        tracing::warn!(
+            dropped_seq = old.scan.user_header().sequence,
+            "worker busy: dropped the older queued frame"
+        );
+        bump(counters, |c| c.dropped_under_pressure += 1);
+    }
+}
+
+struct WorkerCtx {
+    publisher: ExtrinsicsPublisher,
+    ecfg: EstimatorConfig,
+    dcfg: DaemonConfig,
+    initial: Pose,
+    accepted_before: u64,
+    state_path: PathBuf,
+    prefix: String,
+}
+
+fn state_code(s: CalibrationState) -> u32 {
+    match s {
+        CalibrationState::Monitoring => state::MONITORING,
+        CalibrationState::Correcting => state::CORRECTING,
+        CalibrationState::Converged => state::CONVERGED,
+        CalibrationState::Featureless => state::FEATURELESS,
+    }
+}
+
+/// The message for the current extrinsic.
+struct Outgoing {
+    msg: Extrinsics,
+}
+
+impl Outgoing {
+    fn new(ctx: &WorkerCtx, t: &Pose) -> Self {
+        let mut msg = Extrinsics {
+            schema_version: SCHEMA_VERSION,
+            algorithm_version: ALGORITHM_VERSION,
+            sequence: 0,
+            parent_frame: frame_name(&ctx.dcfg.parent_frame),
+            child_frame: frame_name(&ctx.dcfg.child_frame),
+            rotation: [0.0; 9],
+            translation: [0.0; 3],
+            covariance: [0.0; 36],
+            confidence: 0.0,
+            state: state::INITIAL,
+            dropped_frames: 0,
+            camera_sequence: 0,
+            lidar_sequence: 0,
+            window_first_lidar_sequence: 0,
+            source_publish_stamp_ns: 0,
+            publish_stamp_ns: 0,
+            accepted_updates: 0,
+        };
+        set_pose(&mut msg, t);
+        Outgoing { msg }
+    }
+
+    fn publish(&mut self, p: &ExtrinsicsPublisher, counters: &Mutex<Counters>) {
+        let c = match counters.lock() {
+            Ok(c) => *c,
+            Err(p) => *p.into_inner(),
+        };
+        self.msg.dropped_frames = (c.dropped_under_pressure + c.rejected) as u32;
+        self.msg.publish_stamp_ns = now_ns();
+        match p.publish(&self.msg) {
+            Ok(_) => bump(counters, |c| c.extrinsics_published += 1),
+            Err(e) => tracing::warn!("publishing extrinsics failed: {e}"),
+        }
+        self.msg.sequence += 1;
+    }
+}
+
+fn set_pose(msg: &mut Extrinsics, t: &Pose) {
+    let m = pose_to_row_major(t);
+    msg.rotation = [m[0], m[1], m[2], m[4], m[5], m[6], m[8], m[9], m[10]];
+    msg.translation = [m[3], m[7], m[11]];
+}
+
+fn intrinsics(i: &CameraInfo) -> Intrinsics {
+    Intrinsics {
+        fx: i.fx,
+        fy: i.fy,
+        cx: i.cx,
+        cy: i.cy,
+        width: i.width,
+        height: i.height,
+    }
+}
+
+fn worker_loop(
+    ctx: WorkerCtx,
+    inbox: &Inbox<Job, CameraInfo>,
+    counters: &Mutex<Counters>,
+) -> Latency {
+    let mut latency = Latency::new();
+    let mut est: Option<Estimator> = None;
+    let mut out = Outgoing::new(&ctx, &ctx.initial);
+    let mut accepted = ctx.accepted_before;
+    let mut window: std::collections::VecDeque<u64> = std::collections::VecDeque::new();
+    // Late joiners get the starting extrinsic before any frame arrives.
+    out.publish(&ctx.publisher, counters);
+    loop {
+        match inbox.take(Duration::from_millis(200)) {
+            Work::Stop => break,
+            Work::Idle => ctx.publisher.serve_late_joiners(),
+            Work::NoInput => {
+                out.msg.state = state::NO_INPUT;
+                out.publish(&ctx.publisher, counters);
+            }
+            Work::Info(i) => {
+                let current = est.as_ref().map_or(ctx.initial, |e| e.extrinsic());
+                let mut e = Estimator::new(ctx.ecfg.clone(), intrinsics(&i), ctx.initial);
+                e.set_extrinsic(current);
+                est = Some(e);
+                window.clear();
+            }
+            Work::Job(job) => {
+                let Some(e) = est.as_mut() else {
+                    continue;
+                };
+                let t_start = now_ns();
+                let ch = *job.camera.user_header();
+                let sh = *job.scan.user_header();
+                let format = if ch.pixel_format == PIXEL_GRAY8 {
+                    PixelFormat::Gray8
+                } else {
+                    PixelFormat::Rgb8
+                };
+                let view = ImageView {
+                    width: ch.width,
+                    height: ch.height,
+                    stride: ch.stride as usize,
+                    format,
+                    data: job.camera.payload(),
+                };
+                let scan = ScanView {
+                    points: job.scan.payload(),
+                };
+                let stamp_s = sh.capture_stamp_ns as f64 * 1e-9;
+                let prepared = {
+                    let _span = tracing::debug_span!("features", seq = sh.sequence).entered();
+                    e.prepare(&view, &scan, stamp_s)
+                };
+                let prepared = match prepared {
+                    Ok(p) => p,
+                    Err(err) => {
+                        let what = match &err {
+                            UpdateError::Image(_) => "camera frame",
+                            UpdateError::Scan(_) => "LiDAR scan",
+                        };
+                        tracing::warn!(seq = sh.sequence, "{what} refused by the estimator: {err}");
+                        bump(counters, |c| c.rejected += 1);
+                        continue;
+                    }
+                };
+                let t_feat = now_ns();
+                let rep = {
+                    let _span = tracing::debug_span!("search", seq = sh.sequence).entered();
+                    e.search(sh.sequence, prepared)
+                };
+                let t_search = now_ns();
+                if rep.state != CalibrationState::Featureless {
+                    window.push_back(sh.sequence);
+                    while window.len() > rep.window_len.max(1) {
+                        window.pop_front();
+                    }
+                }
+                if rep.updated {
+                    accepted += 1;
+                }
+                let m = &mut out.msg;
+                set_pose(m, &rep.extrinsic);
+                for r in 0..6 {
+                    for c in 0..6 {
+                        m.covariance[r * 6 + c] = rep.covariance[(r, c)];
+                    }
+                }
+                m.confidence = rep.confidence;
+                m.state = state_code(rep.state);
+                m.camera_sequence = ch.sequence;
+                m.lidar_sequence = sh.sequence;
+                m.window_first_lidar_sequence = window.front().copied().unwrap_or(sh.sequence);
+                m.source_publish_stamp_ns = sh.publish_stamp_ns;
+                m.accepted_updates = accepted;
+                {
+                    let _span = tracing::debug_span!("publish", seq = sh.sequence).entered();
+                    out.publish(&ctx.publisher, counters);
+                }
+                let t_pub = now_ns();
+                // Release the shared-memory samples before the (slow) state write.
+                drop(job);
+                let us = |a: u64, b: u64| b.saturating_sub(a) / 1000;
+                latency.record(&StageTimes {
+                    wait_us: us(sh.publish_stamp_ns, t_start),
+                    features_us: us(t_start, t_feat),
+                    search_us: us(t_feat, t_search),
+                    publish_us: us(t_search, t_pub),
+                    total_us: us(sh.publish_stamp_ns, t_pub),
+                });
+                bump(counters, |c| {
+                    c.frames_processed += 1;
+                    c.accepted_updates = accepted - ctx.accepted_before;
+                });
+                tracing::info!(
+                    seq = sh.sequence,
+                    state = rep.state.name(),
+                    confidence = format!("{:.2}", rep.confidence),
+                    updated = rep.updated,
+                    update_ms = format!("{:.1}", us(sh.publish_stamp_ns, t_pub) as f64 / 1e3),
+                    "frame"
+                );
+                if rep.updated {
+                    let s = PersistedState {
+                        t_cam_lidar: pose_to_row_major(&rep.extrinsic),
+                        confidence: rep.confidence,
+                        lidar_sequence: sh.sequence,
+                        accepted_updates: accepted,
+                        prefix: ctx.prefix.clone(),
+                    };
+                    if let Err(err) = write_state(&ctx.state_path, &s) {
+                        tracing::warn!("persisting the accepted extrinsic failed: {err}");
+                        bump(counters, |c| c.state_write_failures += 1);
+                    }
+                }
+            }
+        }
+    }
+    latency
+}

@@ -1,0 +1,320 @@
+//! `kitti-replay`: the replay producer. Publishes a KITTI raw drive (or the synthetic street) through
+//! the producer shim as a camera and a LiDAR would, optionally with a simulated mount drift applied to
+//! the LiDAR points, and the true extrinsic of every scan on the ground-truth service (evaluation only).
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use calib_core::geometry::pose_to_row_major;
+use calib_datasets::{Drift, DriftTransform, FrameSource};
+use calib_ipc::producer::{GroundTruthPublisher, ProducerConfig, SensorProducer};
+use calib_ipc::services::Opener;
+use calib_ipc::{Prefix, now_ns};
+use calib_msgs::{CameraInfo, DISTORTION_NONE, PIXEL_GRAY8, PIXEL_RGB8};
+use clap::Parser;
+
+#[derive(Parser, Debug)]
+#[command(
+    version,
+    about = "Replay KITTI raw (or the synthetic street) into iceoryx2 shared memory"
+)]
+struct Args {
+    /// KITTI raw drive folder (the `*_sync` folder or one above it).
+    #[arg(long, conflicts_with = "synthetic")]
+    kitti_raw: Option<PathBuf>,
+    /// Seed of the synthetic street world (the default source, seed 1, when no --kitti-raw is given).
+    #[arg(long)]
+    synthetic: Option<u64>,
+    /// DRIFT.json (the calib-eval format): from each event's frame on, LiDAR points move as if the
+    /// mount had moved by D.
+    #[arg(long, conflicts_with = "paper_drift")]
+    drift: Option<PathBuf>,
+    /// The paper's drift protocol with this seed instead of a file.
+    #[arg(long)]
+    paper_drift: Option<u64>,
+    /// Frames per second, `recorded` (the drive's timestamps) or `max` (as fast as possible).
+    #[arg(long, default_value = "10")]
+    rate: String,
+    /// Replay the range this many times back to back; scans are numbered from 0 across loops.
+    #[arg(long, default_value_t = 1)]
+    loops: usize,
+    /// KITTI: frame range `A..B`; synthetic: a frame count `N`.
+    #[arg(long)]
+    frames: Option<String>,
+    /// Deployment prefix (must match the daemon's).
+    #[arg(long, default_value = "calib")]
+    prefix: String,
+    /// Wait this long for a subscriber on both sensor services before the first frame (0: don't).
+    #[arg(long, default_value_t = 10.0)]
+    wait_subscribers: f64,
+    /// Scan capacity of the LiDAR publisher (shared memory is sized for it at start).
+    #[arg(long, default_value_t = 150_000)]
+    max_scan_points: usize,
+}
+
+fn main() {
+    calib_sidecar::init_tracing();
+    if let Err(e) = run(Args::parse()) {
+        eprintln!("kitti-replay: error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+enum Rate {
+    Hz(f64),
+    Recorded,
+    Max,
+}
+
+fn parse_rate(s: &str) -> Result<Rate> {
+    Ok(match s {
+        "recorded" => Rate::Recorded,
+        "max" => Rate::Max,
+        _ => {
+            let hz: f64 = s
+                .parse()
+                .with_context(|| format!("--rate {s:?}: expected HZ, recorded or max"))?;
+            if !(hz.is_finite() && hz > 0.0) {
+                bail!("--rate {s:?}: must be positive");
+            }
+            Rate::Hz(hz)
+        }
+    })
+}
+
+fn parse_range(s: Option<&str>, len: usize) -> Result<std::ops::Range<usize>> {
+    let Some(s) = s else { return Ok(0..len) };
+    let Some((a, b)) = s.split_once("..") else {
+        bail!("--frames {s:?}: expected A..B")
+    };
+    let a: usize = a
+        .parse()
+        .with_context(|| format!("--frames {s:?}: bad start"))?;
+    let b: usize = if b.is_empty() {
+        len
+    } else {
+        b.parse()
+            .with_context(|| format!("--frames {s:?}: bad end"))?
+    };
+    if a >= b || b > len {
+        bail!("--frames {s:?}: the drive has frames 0..{len}");
+    }
+    Ok(a..b)
+}
+
+/// Validate a Velodyne `.bin` without decoding it into a buffer: size, and every coordinate finite.
+fn check_velodyne_bytes(path: &Path, bytes: &[u8]) -> Result<usize> {
+    if bytes.is_empty() {
+        bail!("{}: empty scan (0 bytes)", path.display());
+    }
+    if !bytes.len().is_multiple_of(16) {
+        bail!(
+            "{}: size {} bytes is not a multiple of 16 (4 little-endian f32 per point)",
+            path.display(),
+            bytes.len()
+        );
+    }
+    for (i, c) in bytes.chunks_exact(16).enumerate() {
+        for k in 0..3 {
+            let v = f32::from_le_bytes([c[4 * k], c[4 * k + 1], c[4 * k + 2], c[4 * k + 3]]);
+            if !v.is_finite() {
+                bail!("{}: point {i} has a non-finite coordinate", path.display());
+            }
+        }
+    }
+    Ok(bytes.len() / 16)
+}
+
+fn point_at(bytes: &[u8], i: usize) -> [f32; 4] {
+    let c = &bytes[16 * i..16 * i + 16];
+    let f = |k: usize| f32::from_le_bytes([c[4 * k], c[4 * k + 1], c[4 * k + 2], c[4 * k + 3]]);
+    [f(0), f(1), f(2), f(3)]
+}
+
+fn run(args: Args) -> Result<()> {
+    let prefix = Prefix::new(&args.prefix)?;
+    let rate = parse_rate(&args.rate)?;
+    if args.loops == 0 {
+        bail!("--loops must be at least 1");
+    }
+    let (source, range) = match (&args.kitti_raw, args.synthetic) {
+        (Some(dir), _) => {
+            let src = FrameSource::kitti_raw(dir)?;
+            let range = parse_range(args.frames.as_deref(), src.len())?;
+            (src, range)
+        }
+        (None, seed) => {
+            let n = match args.frames.as_deref() {
+                None => 60,
+                Some(s) => s
+                    .parse::<usize>()
+                    .with_context(|| format!("--frames {s:?}: expected a frame count"))?,
+            };
+            (FrameSource::synthetic(seed.unwrap_or(1), n), 0..n)
+        }
+    };
+    let total = range.len() * args.loops;
+    let drift = match (&args.drift, args.paper_drift) {
+        (Some(p), _) => Drift::read(p)?,
+        (None, Some(seed)) => Drift::paper_protocol(seed, total as u64, 1.0, 0.05, 0.5, 10),
+        (None, None) => Drift::none(),
+    };
+    let k = source.intrinsics();
+    let t_calib = source.t_calib();
+
+    let setup = calib_ipc::setup::node(&prefix, "kitti-replay")?;
+    let opener = Opener::new(&setup.node, &setup.config, &prefix);
+    let mut producer = SensorProducer::new(
+        &opener,
+        ProducerConfig {
+            sensor_id: 2,
+            max_image_bytes: k.width as usize * k.height as usize * 3,
+            max_scan_points: args.max_scan_points,
+        },
+    )?;
+    let truth = GroundTruthPublisher::new(&opener)?;
+    producer.publish_camera_info(CameraInfo {
+        width: k.width,
+        height: k.height,
+        fx: k.fx,
+        fy: k.fy,
+        cx: k.cx,
+        cy: k.cy,
+        distortion_model: DISTORTION_NONE,
+        ..Default::default()
+    })?;
+
+    if args.wait_subscribers > 0.0 {
+        let deadline = Instant::now() + Duration::from_secs_f64(args.wait_subscribers);
+        loop {
+            let (c, l) = producer.subscribers();
+            if c > 0 && l > 0 {
+                break;
+            }
+            if Instant::now() > deadline {
+                tracing::warn!(
+                    "no subscriber after {:.1} s; replaying anyway",
+                    args.wait_subscribers
+                );
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+    tracing::info!(
+        frames = total,
+        drift_events = drift.events.len(),
+        prefix = %prefix,
+        "replay starting"
+    );
+
+    let start = Instant::now();
+    let mut prev_due: Option<f64> = None;
+    let mut schedule = start;
+    let mut published = 0usize;
+    for f in 0..total {
+        if setup.node.wait(Duration::ZERO).is_err() {
+            tracing::info!("termination requested; stopping the replay");
+            break;
+        }
+        let j = range.start + f % range.len();
+        let d = drift.at(f as u64);
+        let m = DriftTransform::new(&t_calib, &d);
+        // Rendering a synthetic frame takes a while: do it before the schedule point.
+        let synthetic = match &source {
+            FrameSource::Synthetic { .. } => Some(source.load(j)?),
+            FrameSource::Kitti(_) => None,
+        };
+        let stamp_s = match (&source, &synthetic) {
+            (_, Some(fr)) => fr.stamp_s,
+            (FrameSource::Kitti(drive), None) => drive.frames[j].stamp_s,
+            (FrameSource::Synthetic { .. }, None) => unreachable!("loaded above"),
+        };
+        // The schedule is absolute, so it does not drift; recorded stamps restart each loop.
+        let due = stamp_s;
+        let wait_until = match rate {
+            Rate::Max => None,
+            Rate::Hz(hz) => Some(start + Duration::from_secs_f64(f as f64 / hz)),
+            Rate::Recorded => {
+                // Step by the recorded gap, clamped: stamps jump back at each loop seam.
+                if let Some(prev) = prev_due {
+                    schedule += Duration::from_secs_f64((due - prev).clamp(0.0, 1.0));
+                }
+                prev_due = Some(due);
+                Some(schedule)
+            }
+        };
+        if let Some(t) = wait_until {
+            let now = Instant::now();
+            if t > now {
+                std::thread::sleep(t - now);
+            }
+        }
+        let stamp_ns = (stamp_s * 1e9).round() as u64;
+        let scan_seq = producer.next_scan_sequence();
+        truth.publish(scan_seq, pose_to_row_major(&(d * t_calib)))?;
+        match &source {
+            FrameSource::Kitti(drive) => {
+                let files = &drive.frames[j];
+                let png = std::fs::read(&files.image)
+                    .with_context(|| format!("reading {}", files.image.display()))?;
+                let h = producer
+                    .publish_png(&png, stamp_ns)
+                    .with_context(|| format!("{}", files.image.display()))?;
+                if (h.width, h.height) != (k.width, k.height) {
+                    bail!(
+                        "{}: image is {}x{}, the drive's camera is {}x{}",
+                        files.image.display(),
+                        h.width,
+                        h.height,
+                        k.width,
+                        k.height
+                    );
+                }
+                let bytes = std::fs::read(&files.scan)
+                    .with_context(|| format!("reading {}", files.scan.display()))?;
+                let n = check_velodyne_bytes(&files.scan, &bytes)?;
+                // Parsed, drifted and written into shared memory in one pass.
+                producer
+                    .publish_scan_with(n, stamp_ns, |i| m.apply(point_at(&bytes, i)))
+                    .with_context(|| format!("{}", files.scan.display()))?;
+            }
+            FrameSource::Synthetic { .. } => {
+                let Some(frame) = synthetic else {
+                    unreachable!("loaded above")
+                };
+                let fmt = match frame.image.format {
+                    calib_core::PixelFormat::Gray8 => PIXEL_GRAY8,
+                    calib_core::PixelFormat::Rgb8 => PIXEL_RGB8,
+                };
+                let data = &frame.image.data;
+                producer.publish_image_with(
+                    frame.image.width,
+                    frame.image.height,
+                    fmt,
+                    stamp_ns,
+                    |buf| {
+                        buf.copy_from_slice(data);
+                        Ok(())
+                    },
+                )?;
+                let pts = &frame.scan;
+                producer.publish_scan_with(pts.len(), stamp_ns, |i| m.apply(pts[i]))?;
+            }
+        }
+        published += 1;
+        if f % 10 == 0 {
+            tracing::info!(frame = f, "replayed");
+        }
+    }
+    // Give subscribers a moment to take the last samples before this process's segments go away.
+    std::thread::sleep(Duration::from_millis(300));
+    tracing::info!(
+        published,
+        seconds = format!("{:.1}", start.elapsed().as_secs_f64()),
+        stamp_now = now_ns(),
+        "replay done"
+    );
+    Ok(())
+}

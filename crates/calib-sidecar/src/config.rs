@@ -1,0 +1,185 @@
+//! The daemon's inputs from files: its TOML tunables and the initial extrinsic.
+
+use std::collections::BTreeMap;
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use calib_core::geometry::pose_from_row_major;
+use calib_core::{EstimatorConfig, Pose};
+use serde::Deserialize;
+
+/// Why a configuration input was refused; names the file (and the line where there is one).
+#[derive(Debug)]
+pub struct ConfigError {
+    pub path: PathBuf,
+    pub line: Option<usize>,
+    pub problem: String,
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self.line {
+            Some(l) => write!(f, "{}:{l}: {}", self.path.display(), self.problem),
+            None => write!(f, "{}: {}", self.path.display(), self.problem),
+        }
+    }
+}
+
+impl std::error::Error for ConfigError {}
+
+fn err(path: &Path, line: Option<usize>, problem: impl Into<String>) -> ConfigError {
+    ConfigError {
+        path: path.to_path_buf(),
+        line,
+        problem: problem.into(),
+    }
+}
+
+/// `[daemon]` of the TOML file.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DaemonConfig {
+    /// A camera frame and a LiDAR scan pair when their capture stamps are this close.
+    pub pair_tolerance_ms: f64,
+    /// No frame for this long: publish the held extrinsic with state `no_input`.
+    pub input_timeout_ms: u64,
+    /// Frame names carried by the extrinsics messages.
+    pub parent_frame: String,
+    pub child_frame: String,
+}
+
+impl Default for DaemonConfig {
+    fn default() -> Self {
+        DaemonConfig {
+            pair_tolerance_ms: 50.0,
+            input_timeout_ms: 1000,
+            parent_frame: "camera".into(),
+            child_frame: "lidar".into(),
+        }
+    }
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+struct FileLayout {
+    daemon: DaemonConfig,
+    /// Estimator tunables by the names of `calib-eval --set`.
+    estimator: BTreeMap<String, f64>,
+}
+
+/// Read the TOML file: `[daemon]` keys and `[estimator]` tunables.
+pub fn read_config(path: &Path) -> Result<(DaemonConfig, EstimatorConfig), ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|e| err(path, None, e.to_string()))?;
+    parse_config(path, &text)
+}
+
+pub fn parse_config(
+    path: &Path,
+    text: &str,
+) -> Result<(DaemonConfig, EstimatorConfig), ConfigError> {
+    let layout: FileLayout = toml::from_str(text).map_err(|e| {
+        let line = e
+            .span()
+            .map(|s| text[..s.start.min(text.len())].lines().count().max(1));
+        err(path, line, e.message().to_string())
+    })?;
+    let mut est = EstimatorConfig::default();
+    for (k, v) in &layout.estimator {
+        est.set(k, *v)
+            .map_err(|e| err(path, None, format!("[estimator] {e}")))?;
+    }
+    let d = &layout.daemon;
+    if !(d.pair_tolerance_ms.is_finite() && d.pair_tolerance_ms >= 0.0) {
+        return Err(err(path, None, "[daemon] pair_tolerance_ms must be ≥ 0"));
+    }
+    Ok((layout.daemon, est))
+}
+
+#[derive(Deserialize)]
+struct ExtrinsicFile {
+    #[serde(rename = "T_cam_lidar")]
+    t_cam_lidar: Vec<f64>,
+}
+
+/// `--initial-extrinsic`: a JSON file `{"T_cam_lidar": [16 numbers, row-major]}`, or a KITTI drive
+/// folder whose calibration files give it.
+pub fn read_initial_extrinsic(path: &Path) -> Result<Pose, ConfigError> {
+    if path.is_dir() {
+        let drive = calib_datasets::RawDrive::open(path)
+            .map_err(|e| err(path, None, format!("as a KITTI drive folder: {e}")))?;
+        return Ok(drive.calibration.t_cam_lidar);
+    }
+    let text = std::fs::read_to_string(path).map_err(|e| err(path, None, e.to_string()))?;
+    parse_initial_extrinsic(path, &text)
+}
+
+pub fn parse_initial_extrinsic(path: &Path, text: &str) -> Result<Pose, ConfigError> {
+    let f: ExtrinsicFile =
+        serde_json::from_str(text).map_err(|e| err(path, Some(e.line()), e.to_string()))?;
+    let m: [f64; 16] = f.t_cam_lidar.as_slice().try_into().map_err(|_| {
+        err(
+            path,
+            None,
+            format!(
+                "T_cam_lidar has {} numbers, expected 16",
+                f.t_cam_lidar.len()
+            ),
+        )
+    })?;
+    pose_from_row_major(&m).ok_or_else(|| {
+        err(
+            path,
+            None,
+            "T_cam_lidar is not a finite rigid transform (orthonormal rotation, last row 0 0 0 1)",
+        )
+    })
+}
+
+/// The JSON text of an initial-extrinsic file.
+pub fn initial_extrinsic_json(t: &Pose) -> String {
+    let m = calib_core::geometry::pose_to_row_major(t);
+    serde_json::json!({ "T_cam_lidar": m.to_vec() }).to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn toml_keys_and_errors() {
+        let p = Path::new("d.toml");
+        let (d, e) = parse_config(
+            p,
+            "[daemon]\npair_tolerance_ms = 20\n[estimator]\ngate_z = 6\n",
+        )
+        .expect("valid");
+        assert_eq!(d.pair_tolerance_ms, 20.0);
+        assert_eq!(e.gate_z, 6.0);
+        let bad = parse_config(p, "[daemon]\n\npair_tolerance = 20\n").expect_err("unknown key");
+        assert_eq!(bad.line, Some(3), "{bad}");
+        let bad = parse_config(p, "[estimator]\nno_such = 1\n").expect_err("unknown tunable");
+        assert!(bad.to_string().contains("no_such"), "{bad}");
+    }
+
+    #[test]
+    fn initial_extrinsic_checks() {
+        let p = Path::new("x.json");
+        let t = parse_initial_extrinsic(
+            p,
+            r#"{"T_cam_lidar": [1,0,0,0.1, 0,1,0,0, 0,0,1,0, 0,0,0,1]}"#,
+        )
+        .expect("valid");
+        assert!((t.translation.vector.x - 0.1).abs() < 1e-12);
+        let back = parse_initial_extrinsic(p, &initial_extrinsic_json(&t)).expect("roundtrip");
+        assert!((back.to_homogeneous() - t.to_homogeneous()).abs().max() < 1e-12);
+        let e = parse_initial_extrinsic(
+            p,
+            r#"{"T_cam_lidar": [2,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1]}"#,
+        )
+        .expect_err("scaled");
+        assert!(e.to_string().contains("rigid"));
+        let e = parse_initial_extrinsic(p, "{\n\"T_cam_lidar\": [1,2,\n").expect_err("truncated");
+        assert!(e.line.is_some());
+        assert!(parse_initial_extrinsic(p, r#"{"T_cam_lidar": [1,0,0]}"#).is_err());
+    }
+}
