@@ -154,9 +154,12 @@ pub fn node(prefix: &Prefix, name: &str) -> Result<NodeSetup, NodeError> {
     })
 }
 
-/// Route iceoryx2's log into `tracing` at warnings and above (its info level is chatty, e.g. the
-/// missing optional config file); `IOX2_LOG_LEVEL` overrides.
+/// Route iceoryx2's log into `tracing` at warnings and above; `IOX2_LOG_LEVEL` overrides. The one
+/// warning every process would print, that no optional config file exists, is silenced by loading the
+/// default configuration quietly first.
 pub fn route_iceoryx2_logs() {
+    set_log_level(LogLevel::Error);
+    let _ = Config::global_config();
     set_log_level_from_env_or(LogLevel::Warn);
 }
 

@@ -80,7 +80,7 @@ pub fn parse_config(
     let layout: FileLayout = toml::from_str(text).map_err(|e| {
         let line = e
             .span()
-            .map(|s| text[..s.start.min(text.len())].lines().count().max(1));
+            .map(|s| text[..s.start.min(text.len())].matches('\n').count() + 1);
         err(path, line, e.message().to_string())
     })?;
     let mut est = EstimatorConfig::default();
