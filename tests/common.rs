@@ -1,6 +1,8 @@
 //! Helpers shared by the system tests: running the estimator over a drifting source, locating the
 //! built binaries, and writing a KITTI-layout drive from the synthetic world.
 
+pub mod procs;
+
 use std::path::{Path, PathBuf};
 
 use calib_core::geometry::{Pose, PoseError};

@@ -1,0 +1,342 @@
+//! The sidecar as separate processes over iceoryx2: replay → daemon → listener, on KITTI and on the
+//! synthetic street; late joiners; persisted state.
+
+use std::time::Duration;
+
+use calib_core::geometry::{Delta, delta_pose};
+use calib_datasets::{Drift, SyntheticWorld};
+use calib_sidecar::state::{PersistedState, write as write_state};
+use calib_system_tests::kitti_drive;
+use calib_system_tests::procs::{
+    Scene, difference, eventually, json_lines, matrix, write_extrinsic,
+};
+
+fn drift_file(scene: &Scene) -> std::path::PathBuf {
+    // 1° about each camera axis and 2 cm: the mount moved before the first frame.
+    let d = delta_pose(&Delta::new(
+        1f64.to_radians(),
+        (-1f64).to_radians(),
+        1f64.to_radians(),
+        0.02,
+        0.0,
+        0.0,
+    ));
+    let p = scene.path("drift.json");
+    std::fs::write(
+        &p,
+        Drift {
+            events: vec![(0, d)],
+        }
+        .to_json(),
+    )
+    .expect("drift file");
+    p
+}
+
+#[test]
+fn kitti_replay_through_the_sidecar_gives_the_offline_estimates() {
+    let drive = kitti_drive();
+    let scene = Scene::new("kitti");
+    let drift = drift_file(&scene);
+    let drive_s = drive.display().to_string();
+    let drift_s = drift.display().to_string();
+    let loops = "2";
+
+    // The offline evaluator on the same frames and drift.
+    let eval_out = scene.path("eval");
+    let status =
+        std::process::Command::new(calib_system_tests::built("calib-eval", "bin", "calib-eval"))
+            .args([
+                "--kitti-raw",
+                &drive_s,
+                "--drift",
+                &drift_s,
+                "--loops",
+                loops,
+                "--out",
+            ])
+            .arg(&eval_out)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .status()
+            .expect("calib-eval runs");
+    assert!(status.success());
+    let report: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(eval_out.join("report.json")).expect("report"),
+    )
+    .expect("report JSON");
+    let offline = report["frames"].as_array().expect("frames");
+    let total = offline.len();
+
+    let latency = scene.path("latency.json");
+    let jsonl = scene.path("extrinsics.jsonl");
+    let state = scene.path("daemon.state");
+    let mut daemon = scene.spawn(
+        "calibrator-daemon",
+        "daemon.log",
+        &[
+            "--initial-extrinsic",
+            &drive_s,
+            "--reset",
+            "--state",
+            state.to_str().expect("utf-8"),
+            "--latency-report",
+            latency.to_str().expect("utf-8"),
+        ],
+    );
+    let mut listener = scene.spawn(
+        "extrinsics-listen",
+        "listener.log",
+        &[
+            "--jsonl",
+            jsonl.to_str().expect("utf-8"),
+            "--until-frame",
+            &(total - 1).to_string(),
+        ],
+    );
+    // 5 Hz: slow enough that the 2-core machine drops no frame, so every estimate can be compared.
+    let mut replay = scene.spawn(
+        "kitti-replay",
+        "replay.log",
+        &[
+            "--kitti-raw",
+            &drive_s,
+            "--drift",
+            &drift_s,
+            "--loops",
+            loops,
+            "--rate",
+            "5",
+        ],
+    );
+    assert_eq!(
+        replay.wait(Duration::from_secs(120)),
+        Some(0),
+        "{}",
+        replay.log_text()
+    );
+    assert_eq!(
+        listener.wait(Duration::from_secs(60)),
+        Some(0),
+        "{}",
+        listener.log_text()
+    );
+    daemon.interrupt();
+
+    let lines = json_lines(&jsonl);
+    let lat: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&latency).expect("latency report"))
+            .expect("JSON");
+    let c = &lat["counters"];
+    assert_eq!(c["rejected"], 0, "{lat}");
+    let dropped = c["dropped_under_pressure"].as_u64().expect("count")
+        + c["lost_in_transport"].as_u64().expect("count");
+    let processed = c["frames_processed"].as_u64().expect("count") as usize;
+    assert_eq!(
+        processed as u64 + dropped,
+        total as u64,
+        "every frame processed or counted as dropped: {lat}"
+    );
+    assert!(lat["update"]["p99_ms"].as_f64().expect("p99") > 0.0);
+
+    // Contract keys, and frames in order.
+    let mut last = None;
+    let mut compared = 0;
+    for l in &lines {
+        for k in [
+            "seq",
+            "frame",
+            "T_cam_lidar",
+            "confidence",
+            "state",
+            "update_latency_us",
+        ] {
+            assert!(l.get(k).is_some(), "key {k} missing in {l}");
+        }
+        let Some(frame) = l["frame"].as_u64() else {
+            assert_eq!(l["state"], "initial");
+            continue;
+        };
+        if let Some(prev) = last {
+            assert!(frame > prev, "frames out of order: {prev} then {frame}");
+        }
+        last = Some(frame);
+        let o = &offline[frame as usize];
+        let (rot, trans) = difference(&matrix(l), &matrix(o));
+        assert!(
+            rot < 0.01 && trans < 0.001,
+            "frame {frame}: sidecar and calib-eval differ by {rot:.4}° / {:.2} mm",
+            trans * 1e3
+        );
+        assert_eq!(l["state"], o["state"], "frame {frame} state");
+        // Measured against the truth: never worse than the uncorrected calibration.
+        let err: Vec<f64> = l["rot_err_deg"]
+            .as_array()
+            .expect("the replay publishes the truth")
+            .iter()
+            .map(|x| x.as_f64().expect("number").abs())
+            .collect();
+        assert!(
+            err.iter().all(|e| *e <= 1.0 + 0.05),
+            "frame {frame}: error {err:?} beyond the 1° drift"
+        );
+        compared += 1;
+    }
+    assert_eq!(compared, processed, "one JSON line per processed frame");
+    assert!(
+        lines.iter().any(|l| l["state"] == "correcting"),
+        "the 1° drift is detected"
+    );
+}
+
+#[test]
+fn the_synthetic_demo_converges_through_three_processes() {
+    let out = std::process::Command::new(calib_system_tests::built(
+        "calib-sidecar",
+        "bin",
+        "sidecar-demo",
+    ))
+    .args(["--frames", "24", "--rate", "4"])
+    .output()
+    .expect("sidecar-demo runs");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "demo failed:\n{text}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // Before the drift frame the error is zero, right after it 1° per axis, at the end small.
+    let at_drift = text
+        .lines()
+        .find(|l| l.contains("frame     5 "))
+        .unwrap_or_else(|| panic!("no line for frame 5:\n{text}"));
+    assert!(at_drift.contains("-1.000 +1.000 -1.000"), "{at_drift}");
+    let last = text
+        .lines()
+        .find(|l| l.contains("mean rotation error per axis over the last"))
+        .unwrap_or_else(|| panic!("no summary:\n{text}"));
+    let v: f64 = last
+        .rsplit(':')
+        .next()
+        .and_then(|s| s.trim().trim_end_matches('°').parse().ok())
+        .unwrap_or_else(|| panic!("unparsable summary {last}"));
+    assert!(v < 0.3, "mean error at the end {v}° (from 1°):\n{text}");
+}
+
+fn start_daemon(
+    scene: &Scene,
+    initial: &std::path::Path,
+    state: &std::path::Path,
+    extra: &[&str],
+) -> calib_system_tests::procs::Proc {
+    let mut args = vec![
+        "--initial-extrinsic",
+        initial.to_str().expect("utf-8"),
+        "--state",
+        state.to_str().expect("utf-8"),
+    ];
+    args.extend_from_slice(extra);
+    scene.spawn("calibrator-daemon", "daemon.log", &args)
+}
+
+/// The first extrinsics message a fresh listener receives.
+fn first_message(scene: &Scene, name: &str) -> serde_json::Value {
+    let jsonl = scene.path(&format!("{name}.jsonl"));
+    let mut l = scene.spawn(
+        "extrinsics-listen",
+        &format!("{name}.log"),
+        &["--count", "1", "--jsonl", jsonl.to_str().expect("utf-8")],
+    );
+    assert_eq!(l.wait(Duration::from_secs(20)), Some(0));
+    json_lines(&jsonl).into_iter().next().expect("one message")
+}
+
+#[test]
+fn a_late_joining_listener_gets_the_current_extrinsic_at_once() {
+    let scene = Scene::new("late");
+    let t = SyntheticWorld::new(2).t_cam_lidar;
+    let initial = scene.path("initial.json");
+    write_extrinsic(&initial, &t);
+    let mut daemon = start_daemon(&scene, &initial, &scene.path("s.state"), &["--reset"]);
+    // No producer at all: the daemon has published its starting extrinsic once, long before.
+    std::thread::sleep(Duration::from_millis(1500));
+    let t0 = std::time::Instant::now();
+    let m = first_message(&scene, "late");
+    assert!(
+        t0.elapsed() < Duration::from_secs(5),
+        "took {:?}",
+        t0.elapsed()
+    );
+    let (rot, trans) = difference(&matrix(&m), &calib_core::geometry::pose_to_row_major(&t));
+    assert!(rot < 1e-9 && trans < 1e-9, "{m}");
+    assert_eq!(m["state"], "initial");
+    daemon.interrupt();
+}
+
+#[test]
+fn the_daemon_resumes_from_its_persisted_state_and_survives_a_corrupt_one() {
+    let scene = Scene::new("state");
+    let t_initial = SyntheticWorld::new(1).t_cam_lidar;
+    let initial = scene.path("initial.json");
+    write_extrinsic(&initial, &t_initial);
+    let t_saved =
+        delta_pose(&Delta::new(0.0, 0.5f64.to_radians(), 0.0, 0.01, 0.0, 0.0)) * t_initial;
+    let state = scene.path("daemon.state");
+    write_state(
+        &state,
+        &PersistedState {
+            t_cam_lidar: calib_core::geometry::pose_to_row_major(&t_saved),
+            confidence: 0.9,
+            lidar_sequence: 7,
+            accepted_updates: 2,
+            prefix: scene.prefix.clone(),
+        },
+    )
+    .expect("state");
+
+    let mut daemon = start_daemon(&scene, &initial, &state, &[]);
+    let m = first_message(&scene, "resume");
+    let saved = calib_core::geometry::pose_to_row_major(&t_saved);
+    assert!(
+        difference(&matrix(&m), &saved).0 < 1e-9,
+        "resumed from the state file: {m}"
+    );
+    daemon.interrupt();
+
+    // A torn state file: fall back to --initial-extrinsic, warn, keep running.
+    let bytes = std::fs::read(&state).expect("state bytes");
+    std::fs::write(&state, &bytes[..bytes.len() / 2]).expect("truncate");
+    let mut daemon = start_daemon(&scene, &initial, &state, &[]);
+    let m = first_message(&scene, "corrupt");
+    let init = calib_core::geometry::pose_to_row_major(&t_initial);
+    assert!(
+        difference(&matrix(&m), &init).0 < 1e-9,
+        "fell back to the initial extrinsic: {m}"
+    );
+    daemon.interrupt();
+    assert!(
+        daemon.log_text().contains("persisted state unusable"),
+        "{}",
+        daemon.log_text()
+    );
+
+    // --reset ignores a good state file.
+    write_state(
+        &state,
+        &PersistedState {
+            t_cam_lidar: saved,
+            confidence: 0.9,
+            lidar_sequence: 7,
+            accepted_updates: 2,
+            prefix: scene.prefix.clone(),
+        },
+    )
+    .expect("state");
+    let mut daemon = start_daemon(&scene, &initial, &state, &["--reset"]);
+    let m = first_message(&scene, "reset");
+    assert!(difference(&matrix(&m), &init).0 < 1e-9, "{m}");
+    daemon.interrupt();
+    let _ = eventually(Duration::from_secs(1), "pose parse", || {
+        pose_from_row_major(&init)
+    });
+}
