@@ -170,3 +170,13 @@ pub fn write_extrinsic(path: &Path, t: &calib_core::Pose) {
     )
     .expect("write extrinsic");
 }
+
+/// A helper process (not one of ours) killed on drop.
+pub struct KillOnDrop(pub Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}

@@ -12,6 +12,7 @@ use calib_msgs::{
 };
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe;
 use image::ImageDecoder;
@@ -280,6 +281,9 @@ impl SensorProducer {
         s.send().map_err(|e| transport(S)(&e))?;
         self.camera_seq += 1;
         self.camera.notify(S)?;
+        // A consumer that joined since the camera info was sent (a restarted daemon) receives it
+        // from the history now; nothing is lost if this fails, it is retried with the next frame.
+        let _ = self.info.publisher.update_connections();
         Ok(header)
     }
 

@@ -84,9 +84,9 @@ impl<C: Stamped, S: Stamped> Pairer<C, S> {
         }
     }
 
-    /// Forget everything pending (a producer restarted).
-    pub fn clear(&mut self) {
-        self.cameras.clear();
+    /// Forget the pending scan (its producer restarted); camera frames stay, the newest of them may
+    /// belong to the restarted producer's first scan.
+    pub fn clear_scan(&mut self) {
         if self.scan.take().is_some() {
             self.unpaired_scans += 1;
         }

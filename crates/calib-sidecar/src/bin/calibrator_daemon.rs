@@ -377,7 +377,7 @@ fn main_loop(
                                 "LiDAR sequence went backwards (producer restarted?); pending frames dropped"
                             );
                             bump(counters, |c| c.sequence_resets += 1);
-                            pairer.clear();
+                            pairer.clear_scan();
                         }
                         SeqVerdict::Next { lost } => {
                             bump(counters, |c| c.lost_in_transport += lost)
