@@ -1,4 +1,5 @@
-//! `calib-eval` as a real process: the report contract, and bad input refused with the file named.
+//! `calib-eval` as a real process: the report contract; and bad input refused with the file named, by
+//! `calib-eval` and by `kitti-replay` alike.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -88,27 +89,46 @@ fn a_kitti_layout_drive_runs_and_loops() {
     assert_eq!(report["frames"][4]["source"].as_str(), Some("0000000000"));
 }
 
-/// Break one file of a fresh drive, run, and expect a non-zero exit whose message names `culprit`.
+/// Break one file of a fresh drive, run both offline tools on it (`calib-eval` and `kitti-replay`), and
+/// expect from each a non-zero exit whose message names `culprit`.
 fn refused(name: &str, break_it: impl FnOnce(&Path), culprit: &str, extra: &[&str]) {
     let dir = scratch(name);
     let drive = write_synthetic_drive(&dir, 2, 2);
     break_it(&drive);
     let out = dir.join("out");
-    let mut args = vec![
+    let drive_s = drive.to_str().expect("utf-8");
+    let mut eval_args = vec![
         "--kitti-raw",
-        drive.to_str().expect("utf-8"),
+        drive_s,
         "--out",
         out.to_str().expect("utf-8"),
     ];
-    args.extend_from_slice(extra);
-    let o = eval(&args);
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success(), "{name}: accepted bad input");
-    assert!(
-        err.contains(culprit),
-        "{name}: message does not name {culprit}: {err}"
-    );
-    assert!(!err.contains("panicked"), "{name}: panicked: {err}");
+    eval_args.extend_from_slice(extra);
+    let prefix = format!("cli{}{name}", std::process::id()).replace('-', "");
+    let mut replay_args = vec![
+        "--kitti-raw",
+        drive_s,
+        "--rate",
+        "max",
+        "--wait-subscribers",
+        "0",
+        "--prefix",
+        &prefix,
+    ];
+    replay_args.extend_from_slice(extra);
+    let replay = Command::new(built("calib-sidecar", "bin", "kitti-replay"))
+        .args(&replay_args)
+        .output()
+        .expect("kitti-replay runs");
+    for (tool, o) in [("calib-eval", eval(&eval_args)), ("kitti-replay", replay)] {
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{tool} {name}: accepted bad input");
+        assert!(
+            err.contains(culprit),
+            "{tool} {name}: message does not name {culprit}: {err}"
+        );
+        assert!(!err.contains("panicked"), "{tool} {name}: panicked: {err}");
+    }
 }
 
 fn bin(drive: &Path) -> PathBuf {

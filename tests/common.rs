@@ -15,6 +15,7 @@ pub struct Run {
     pub uncorrected: Vec<PoseError>,
     pub states: Vec<CalibrationState>,
     pub published: Vec<Pose>,
+    pub truths: Vec<Pose>,
 }
 
 /// Run the estimator over `frames` frames of `source` (looping), the mount drifting by `drift`.
@@ -26,6 +27,7 @@ pub fn run(source: &FrameSource, drift: &Drift, frames: usize) -> Run {
         uncorrected: vec![],
         states: vec![],
         published: vec![],
+        truths: vec![],
     };
     for f in 0..frames {
         let mut fr = source.load(f % source.len()).expect("frame loads");
@@ -44,6 +46,7 @@ pub fn run(source: &FrameSource, drift: &Drift, frames: usize) -> Run {
         out.uncorrected.push(PoseError::between(&t_calib, &truth));
         out.states.push(r.state);
         out.published.push(r.extrinsic);
+        out.truths.push(truth);
     }
     out
 }

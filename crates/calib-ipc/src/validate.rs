@@ -229,4 +229,41 @@ mod tests {
             Err(FrameRejected::PointLayout { .. })
         ));
     }
+
+    use proptest::prelude::*;
+
+    proptest! {
+        /// Whatever a header claims, validation never panics, and whatever it accepts fits the payload.
+        #[test]
+        fn camera_headers_never_overrun(
+            w in any::<u32>(), h in any::<u32>(), stride in any::<u32>(),
+            fmt in 0u32..4, len in 0usize..10_000, info_w in 0u32..100, info_h in 0u32..100,
+        ) {
+            let hd = cam(w, h, stride, fmt);
+            if camera_frame(&hd, len, (info_w, info_h)).is_ok() {
+                let bpp = bytes_per_pixel(fmt).expect("accepted format") as u64;
+                let last_row_end = stride as u64 * (h as u64 - 1) + w as u64 * bpp;
+                prop_assert!(last_row_end <= len as u64);
+                prop_assert!(stride as u64 >= w as u64 * bpp);
+            }
+        }
+
+        #[test]
+        fn scan_headers_match_their_payload(
+            count in any::<u32>(), stride in any::<u32>(), layout in 0u32..3,
+            pts in proptest::collection::vec(proptest::array::uniform4(any::<f32>()), 0..50),
+        ) {
+            let h = LidarScanHeader {
+                schema_version: SCHEMA_VERSION,
+                point_count: count,
+                point_stride: stride,
+                point_layout: layout,
+                ..Default::default()
+            };
+            if lidar_scan(&h, &pts).is_ok() {
+                prop_assert_eq!(count as usize, pts.len());
+                prop_assert!(pts.iter().all(|p| p[..3].iter().all(|v| v.is_finite())));
+            }
+        }
+    }
 }
