@@ -316,29 +316,35 @@ fn a_producer_killed_mid_run_leaves_the_extrinsic_held_and_a_new_one_is_picked_u
             .then_some(())
     });
     replay.crash();
+    // The daemon also says `no_input` before the first frame; the one that counts follows frames.
+    let after_frames = |lines: &[serde_json::Value]| -> Option<usize> {
+        let first_frame = lines
+            .iter()
+            .position(|l| l["frame"].as_u64().is_some_and(|f| f >= 4))?;
+        lines[first_frame..]
+            .iter()
+            .position(|l| l["state"] == "no_input")
+            .map(|k| first_frame + k)
+    };
     let held = eventually(Duration::from_secs(10), "state no_input", || {
-        json_lines(&jsonl)
-            .into_iter()
-            .find(|l| l["state"] == "no_input")
+        let lines = json_lines(&jsonl);
+        after_frames(&lines).map(|i| lines[i].clone())
     });
     // A new producer (its sequence numbers start again at 0) is picked up.
     let mut replay = scene.spawn("kitti-replay", "replay2.log", &args[..4]);
     eventually(Duration::from_secs(60), "frames after the restart", || {
         let lines = json_lines(&jsonl);
-        let i = lines.iter().position(|l| l["state"] == "no_input")?;
+        let i = after_frames(&lines)?;
         lines[i..]
             .iter()
-            .any(|l| l["frame"].as_u64().is_some())
+            .any(|l| l["state"] != "no_input")
             .then_some(())
     });
     replay.wait(Duration::from_secs(60));
     listener.wait(Duration::from_secs(30));
     daemon.interrupt();
     let before = json_lines(&jsonl);
-    let i = before
-        .iter()
-        .position(|l| l["state"] == "no_input")
-        .expect("no_input");
+    let i = after_frames(&before).expect("no_input after frames");
     assert!(
         difference(&matrix(&before[i - 1]), &matrix(&held)).0 < 1e-12,
         "the extrinsic is held while the producer is gone"

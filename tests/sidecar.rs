@@ -336,7 +336,4 @@ fn the_daemon_resumes_from_its_persisted_state_and_survives_a_corrupt_one() {
     let m = first_message(&scene, "reset");
     assert!(difference(&matrix(&m), &init).0 < 1e-9, "{m}");
     daemon.interrupt();
-    let _ = eventually(Duration::from_secs(1), "pose parse", || {
-        pose_from_row_major(&init)
-    });
 }

@@ -81,7 +81,7 @@ impl Default for EstimatorConfig {
             fine_steps: Steps::deg_m(0.1, 0.02),
             fine_min_steps: Steps::deg_m(0.025, 0.005),
             max_moves: 60,
-            max_evaluations: 1500,
+            max_evaluations: 500,
             grey_radius_px: 3.0,
             grey_enter_fine: 0.4,
             grey_stay_fine: 0.3,

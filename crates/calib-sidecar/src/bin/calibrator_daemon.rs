@@ -374,7 +374,7 @@ fn main_loop(
                         SeqVerdict::Backwards => {
                             tracing::warn!(
                                 seq = h.sequence,
-                                "LiDAR sequence went backwards (producer restarted?); pending frames dropped"
+                                "LiDAR sequence went backwards (producer restarted?); a pending scan is dropped"
                             );
                             bump(counters, |c| c.sequence_resets += 1);
                             pairer.clear_scan();
