@@ -7,9 +7,7 @@ use calib_core::geometry::{Delta, delta_pose};
 use calib_datasets::{Drift, SyntheticWorld};
 use calib_sidecar::state::{PersistedState, write as write_state};
 use calib_system_tests::kitti_drive;
-use calib_system_tests::procs::{
-    Scene, difference, eventually, json_lines, matrix, write_extrinsic,
-};
+use calib_system_tests::procs::{Scene, difference, json_lines, matrix, write_extrinsic};
 
 fn drift_file(scene: &Scene) -> std::path::PathBuf {
     // 1° about each camera axis and 2 cm: the mount moved before the first frame.
