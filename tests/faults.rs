@@ -429,3 +429,76 @@ fn under_a_cpu_hog_frames_are_dropped_and_counted_and_nothing_deadlocks() {
     );
     assert!(n("frames_processed") > 0, "{c}");
 }
+
+#[test]
+fn bad_start_inputs_make_the_daemon_refuse_to_start_naming_file_and_line() {
+    let scene = Scene::new("badstart");
+    let state = scene.path("s.state");
+    let cases: [(&str, &str, &[&str]); 4] = [
+        (
+            "truncated.json",
+            "{\n\"T_cam_lidar\": [1, 0,\n",
+            &["truncated.json:3"],
+        ),
+        (
+            "scaled.json",
+            r#"{"T_cam_lidar": [2,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1]}"#,
+            &["scaled.json", "rigid"],
+        ),
+        (
+            "nan.json",
+            r#"{"T_cam_lidar": [1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,"x"]}"#,
+            &["nan.json:1"],
+        ),
+        ("absent.json", "", &["absent.json"]),
+    ];
+    for (name, text, needles) in cases {
+        let p = scene.path(name);
+        if !text.is_empty() {
+            std::fs::write(&p, text).expect("write");
+        }
+        let mut d = scene.spawn(
+            "calibrator-daemon",
+            &format!("{name}.log"),
+            &[
+                "--initial-extrinsic",
+                p.to_str().expect("utf-8"),
+                "--state",
+                state.to_str().expect("utf-8"),
+                "--reset",
+            ],
+        );
+        assert_eq!(d.wait(Duration::from_secs(20)), Some(1), "{name}");
+        let log = d.log_text();
+        for n in needles {
+            assert!(log.contains(n), "{name}: {n:?} missing in {log}");
+        }
+        assert!(!log.contains("panicked"), "{log}");
+    }
+    let toml = scene.path("daemon.toml");
+    std::fs::write(
+        &toml,
+        "[daemon]\npair_tolerance_ms = 20\n\n[estimator]\ngate_zz = 3\n",
+    )
+    .expect("write");
+    let initial = scene.path("ok.json");
+    write_extrinsic(&initial, &SyntheticWorld::new(1).t_cam_lidar);
+    let mut d = scene.spawn(
+        "calibrator-daemon",
+        "toml.log",
+        &[
+            "--initial-extrinsic",
+            initial.to_str().expect("utf-8"),
+            "--config",
+            toml.to_str().expect("utf-8"),
+            "--state",
+            state.to_str().expect("utf-8"),
+        ],
+    );
+    assert_eq!(d.wait(Duration::from_secs(20)), Some(1));
+    let log = d.log_text();
+    assert!(
+        log.contains("daemon.toml") && log.contains("gate_zz"),
+        "{log}"
+    );
+}
