@@ -38,7 +38,14 @@ fn assert_never_worse(name: &str, r: &Run) {
             to * 100.0
         );
     }
-    eprintln!("{name}: {} published changes, none worse", ch.len());
+    let worst = ch
+        .iter()
+        .map(|&(_, new, old, ..)| new - old)
+        .fold(f64::NEG_INFINITY, f64::max);
+    eprintln!(
+        "{name}: {} published changes; largest increase of the geodesic error {worst:+.3}°",
+        ch.len()
+    );
 }
 
 #[test]

@@ -120,6 +120,10 @@ fn kitti_replay_through_the_sidecar_gives_the_offline_estimates() {
         listener.log_text()
     );
     daemon.interrupt();
+    assert!(
+        daemon.log_text().contains("capture time went backwards"),
+        "the loop seam is noticed"
+    );
 
     let lines = json_lines(&jsonl);
     let lat: serde_json::Value =

@@ -44,6 +44,14 @@ pub fn read_velodyne_bin(path: &Path) -> Result<Vec<[f32; 4]>, ReadError> {
 
 /// Parse the bytes of a Velodyne `.bin`; the error says what is wrong.
 pub fn parse_velodyne_bin(bytes: &[u8]) -> Result<Vec<[f32; 4]>, String> {
+    let n = check_velodyne_bin(bytes)?;
+    Ok((0..n).map(|i| velodyne_point(bytes, i)).collect())
+}
+
+/// Check the bytes of a Velodyne `.bin` without decoding them into a buffer (a producer then decodes
+/// each point straight into shared memory with [`velodyne_point`]): the number of points, or what is
+/// wrong.
+pub fn check_velodyne_bin(bytes: &[u8]) -> Result<usize, String> {
     if bytes.is_empty() {
         return Err("empty scan (0 bytes)".into());
     }
@@ -53,16 +61,22 @@ pub fn parse_velodyne_bin(bytes: &[u8]) -> Result<Vec<[f32; 4]>, String> {
             bytes.len()
         ));
     }
-    let mut pts = Vec::with_capacity(bytes.len() / 16);
-    for (i, c) in bytes.chunks_exact(16).enumerate() {
-        let f = |k: usize| f32::from_le_bytes([c[4 * k], c[4 * k + 1], c[4 * k + 2], c[4 * k + 3]]);
-        let p = [f(0), f(1), f(2), f(3)];
+    let n = bytes.len() / 16;
+    for i in 0..n {
+        let p = velodyne_point(bytes, i);
         if !p.iter().all(|v| v.is_finite()) {
             return Err(format!("point {i} has a non-finite value {p:?}"));
         }
-        pts.push(p);
     }
-    Ok(pts)
+    Ok(n)
+}
+
+/// Point `i` of checked `.bin` bytes.
+#[inline]
+pub fn velodyne_point(bytes: &[u8], i: usize) -> [f32; 4] {
+    let c = &bytes[16 * i..16 * i + 16];
+    let f = |k: usize| f32::from_le_bytes([c[4 * k], c[4 * k + 1], c[4 * k + 2], c[4 * k + 3]]);
+    [f(0), f(1), f(2), f(3)]
 }
 
 /// Decode a PNG (8-bit gray or RGB/RGBA, converted to RGB).

@@ -102,3 +102,24 @@ impl FrameSource {
         }
     }
 }
+
+/// `--frames A..B` (B exclusive, empty B: to the end) as a range of frame indices of a source with `len`
+/// frames; `None` is all of them. The error says what is wrong.
+pub fn parse_frame_range(s: Option<&str>, len: usize) -> Result<std::ops::Range<usize>, String> {
+    let Some(s) = s else { return Ok(0..len) };
+    let Some((a, b)) = s.split_once("..") else {
+        return Err(format!("--frames {s:?}: expected A..B"));
+    };
+    let a: usize = a
+        .parse()
+        .map_err(|_| format!("--frames {s:?}: bad start"))?;
+    let b: usize = if b.is_empty() {
+        len
+    } else {
+        b.parse().map_err(|_| format!("--frames {s:?}: bad end"))?
+    };
+    if a >= b || b > len {
+        return Err(format!("--frames {s:?}: the drive has frames 0..{len}"));
+    }
+    Ok(a..b)
+}

@@ -223,21 +223,5 @@ fn apply_override(cfg: &mut EstimatorConfig, kv: &str) -> Result<()> {
 }
 
 fn parse_range(s: Option<&str>, len: usize) -> Result<std::ops::Range<usize>> {
-    let Some(s) = s else { return Ok(0..len) };
-    let Some((a, b)) = s.split_once("..") else {
-        bail!("--frames {s:?}: expected A..B")
-    };
-    let a: usize = a
-        .parse()
-        .with_context(|| format!("--frames {s:?}: bad start"))?;
-    let b: usize = if b.is_empty() {
-        len
-    } else {
-        b.parse()
-            .with_context(|| format!("--frames {s:?}: bad end"))?
-    };
-    if a >= b || b > len {
-        bail!("--frames {s:?}: the drive has frames 0..{len}");
-    }
-    Ok(a..b)
+    calib_datasets::parse_frame_range(s, len).map_err(|e| anyhow::anyhow!(e))
 }

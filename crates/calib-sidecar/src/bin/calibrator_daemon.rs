@@ -365,6 +365,15 @@ fn main_loop(
                     last_input_ns = now_ns();
                     no_input_signalled = false;
                     let h = *s.user_header();
+                    if let Some(prev) = scan_seq.last_stamp
+                        && h.capture_stamp_ns < prev
+                    {
+                        tracing::warn!(
+                            seq = h.sequence,
+                            back_s = (prev - h.capture_stamp_ns) as f64 * 1e-9,
+                            "LiDAR capture time went backwards (a replay seam or a clock reset); the local map restarts"
+                        );
+                    }
                     match scan_seq.check(h.sequence, h.capture_stamp_ns) {
                         SeqVerdict::Duplicate => {
                             tracing::warn!(seq = h.sequence, "duplicate LiDAR scan dropped");

@@ -2,11 +2,12 @@
 //! the producer shim as a camera and a LiDAR would, optionally with a simulated mount drift applied to
 //! the LiDAR points, and the true extrinsic of every scan on the ground-truth service (evaluation only).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use calib_core::geometry::pose_to_row_major;
+use calib_datasets::kitti::{check_velodyne_bin, velodyne_point};
 use calib_datasets::{Drift, DriftTransform, FrameSource};
 use calib_ipc::producer::{GroundTruthPublisher, ProducerConfig, SensorProducer};
 use calib_ipc::services::Opener;
@@ -84,52 +85,7 @@ fn parse_rate(s: &str) -> Result<Rate> {
 }
 
 fn parse_range(s: Option<&str>, len: usize) -> Result<std::ops::Range<usize>> {
-    let Some(s) = s else { return Ok(0..len) };
-    let Some((a, b)) = s.split_once("..") else {
-        bail!("--frames {s:?}: expected A..B")
-    };
-    let a: usize = a
-        .parse()
-        .with_context(|| format!("--frames {s:?}: bad start"))?;
-    let b: usize = if b.is_empty() {
-        len
-    } else {
-        b.parse()
-            .with_context(|| format!("--frames {s:?}: bad end"))?
-    };
-    if a >= b || b > len {
-        bail!("--frames {s:?}: the drive has frames 0..{len}");
-    }
-    Ok(a..b)
-}
-
-/// Validate a Velodyne `.bin` without decoding it into a buffer: size, and every coordinate finite.
-fn check_velodyne_bytes(path: &Path, bytes: &[u8]) -> Result<usize> {
-    if bytes.is_empty() {
-        bail!("{}: empty scan (0 bytes)", path.display());
-    }
-    if !bytes.len().is_multiple_of(16) {
-        bail!(
-            "{}: size {} bytes is not a multiple of 16 (4 little-endian f32 per point)",
-            path.display(),
-            bytes.len()
-        );
-    }
-    for (i, c) in bytes.chunks_exact(16).enumerate() {
-        for k in 0..3 {
-            let v = f32::from_le_bytes([c[4 * k], c[4 * k + 1], c[4 * k + 2], c[4 * k + 3]]);
-            if !v.is_finite() {
-                bail!("{}: point {i} has a non-finite coordinate", path.display());
-            }
-        }
-    }
-    Ok(bytes.len() / 16)
-}
-
-fn point_at(bytes: &[u8], i: usize) -> [f32; 4] {
-    let c = &bytes[16 * i..16 * i + 16];
-    let f = |k: usize| f32::from_le_bytes([c[4 * k], c[4 * k + 1], c[4 * k + 2], c[4 * k + 3]]);
-    [f(0), f(1), f(2), f(3)]
+    calib_datasets::parse_frame_range(s, len).map_err(|e| anyhow::anyhow!(e))
 }
 
 fn run(args: Args) -> Result<()> {
@@ -274,10 +230,11 @@ fn run(args: Args) -> Result<()> {
                 }
                 let bytes = std::fs::read(&files.scan)
                     .with_context(|| format!("reading {}", files.scan.display()))?;
-                let n = check_velodyne_bytes(&files.scan, &bytes)?;
+                let n = check_velodyne_bin(&bytes)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", files.scan.display()))?;
                 // Parsed, drifted and written into shared memory in one pass.
                 producer
-                    .publish_scan_with(n, stamp_ns, |i| m.apply(point_at(&bytes, i)))
+                    .publish_scan_with(n, stamp_ns, |i| m.apply(velodyne_point(&bytes, i)))
                     .with_context(|| format!("{}", files.scan.display()))?;
             }
             FrameSource::Synthetic { .. } => {
