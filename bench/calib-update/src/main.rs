@@ -10,6 +10,11 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
+// As deployed (the daemon and calib-eval use it too): glibc's malloc maps and unmaps LSD's large
+// per-frame buffers every frame; mimalloc keeps them.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use anyhow::{Context, Result};
 use calib_core::{Estimator, EstimatorConfig, ScanView};
 use calib_datasets::{Drift, FrameSource, apply_drift};

@@ -415,20 +415,32 @@ impl ImageFeatures {
     fn distance_transform(&mut self) {
         let (w, h) = (self.width, self.height);
         let inf = 1e20f32;
+        // Vertical pass. For a binary image Felzenszwalb–Huttenlocher's first 1-D pass is the squared
+        // distance to the nearest line pixel of the same column: two row-major sweeps give it exactly,
+        // without walking the image column by column (strided, cache-hostile).
+        let (lines, d) = (&self.lines, &mut self.dist2);
         for x in 0..w {
-            for y in 0..h {
-                self.col_buf[y] = if self.lines[y * w + x] != 0 { 0.0 } else { inf };
-            }
-            edt_1d(
-                &self.col_buf[..h],
-                &mut self.env_out[..h],
-                &mut self.env_v,
-                &mut self.env_z,
-            );
-            for y in 0..h {
-                self.dist2[y * w + x] = self.env_out[y];
+            d[x] = if lines[x] != 0 { 0.0 } else { inf };
+        }
+        for y in 1..h {
+            let (above, rest) = d.split_at_mut(y * w);
+            let above = &above[(y - 1) * w..];
+            let row = &mut rest[..w];
+            for ((o, &a), &l) in row.iter_mut().zip(above).zip(&lines[y * w..(y + 1) * w]) {
+                *o = if l != 0 { 0.0 } else { a + 1.0 };
             }
         }
+        for y in (0..h.saturating_sub(1)).rev() {
+            let (head, below) = d.split_at_mut((y + 1) * w);
+            let row = &mut head[y * w..];
+            for (o, &b) in row.iter_mut().zip(&below[..w]) {
+                *o = o.min(b + 1.0);
+            }
+        }
+        for v in d.iter_mut() {
+            *v = if *v >= 1e19 { inf } else { *v * *v };
+        }
+        // Horizontal pass: the exact 1-D transform of each row.
         for y in 0..h {
             self.col_buf[..w].copy_from_slice(&self.dist2[y * w..(y + 1) * w]);
             edt_1d(

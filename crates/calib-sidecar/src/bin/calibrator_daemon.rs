@@ -28,6 +28,11 @@ use calib_sidecar::state::{
 use clap::Parser;
 use iceoryx2::prelude::*;
 
+// glibc's malloc maps and unmaps LSD's large per-frame buffers every frame; mimalloc keeps them
+// (measured: image stage p50 61 -> 35 ms on KITTI).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Parser, Debug)]
 #[command(
     version,
