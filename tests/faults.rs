@@ -18,6 +18,14 @@ use calib_system_tests::procs::{
     Scene, difference, eventually, json_lines, matrix, write_extrinsic,
 };
 
+/// These tests run one at a time: the CPU-hog test would otherwise starve the others' daemons, and
+/// frames dropped under that pressure would change what they can assert.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|p| p.into_inner())
+}
+
 fn counters(path: &std::path::Path) -> serde_json::Value {
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(path).expect("latency report"))
@@ -44,6 +52,7 @@ fn synthetic_daemon(scene: &Scene, seed: u64, extra: &[&str]) -> calib_system_te
 
 #[test]
 fn bad_frames_over_ipc_are_dropped_counted_and_named_and_the_daemon_keeps_going() {
+    let _serial = serial();
     let scene = Scene::new("badinput");
     let mut daemon = synthetic_daemon(&scene, 1, &["--reset"]);
     let jsonl = scene.path("ext.jsonl");
@@ -171,6 +180,19 @@ fn bad_frames_over_ipc_are_dropped_counted_and_named_and_the_daemon_keeps_going(
     p.publish_scan_with(f.scan.len(), stamp, |i| f.scan[i])
         .expect("scan");
     std::thread::sleep(Duration::from_millis(800));
+    // A gap in the scan sequence (5 scans lost before the daemon saw them): counted, the frame used.
+    let f = world.frame(4);
+    let stamp = 2_400_000_000;
+    p.publish_image_with(k.width, k.height, PIXEL_RGB8, stamp, |b| {
+        b.copy_from_slice(&f.image.data);
+        Ok(())
+    })
+    .expect("image");
+    let mut h = scan(0, f.scan.len() as u32);
+    h.sequence = 9;
+    h.capture_stamp_ns = stamp;
+    p.publish_raw_scan(h, &f.scan).expect("scan");
+    std::thread::sleep(Duration::from_millis(800));
 
     assert_eq!(listener.wait(Duration::from_secs(30)), Some(0));
     daemon.interrupt();
@@ -188,16 +210,21 @@ fn bad_frames_over_ipc_are_dropped_counted_and_named_and_the_daemon_keeps_going(
     }
     let c = counters(&scene.path("latency.json"));
     assert_eq!(c["rejected"].as_u64(), Some(bad), "{c}");
-    assert_eq!(c["frames_processed"].as_u64(), Some(4), "{c}");
+    assert_eq!(c["frames_processed"].as_u64(), Some(5), "{c}");
+    assert_eq!(c["lost_in_transport"].as_u64(), Some(5), "{c}");
     let lines = json_lines(&jsonl);
     let states: Vec<&str> = lines.iter().filter_map(|l| l["state"].as_str()).collect();
-    let last_frame = lines
+    let blank = lines
         .iter()
-        .rfind(|l| l["frame"].as_u64().is_some() && l["state"] != "no_input")
-        .expect("frames were processed");
+        .find(|l| l["frame"].as_u64() == Some(3) && l["state"] != "no_input")
+        .expect("the blank frame was processed");
     assert_eq!(
-        last_frame["state"], "featureless",
+        blank["state"], "featureless",
         "a blank image says why: {states:?}"
+    );
+    assert!(
+        lines.iter().any(|l| l["frame"].as_u64() == Some(9)),
+        "the frame after the gap is used"
     );
     // Once the producer goes quiet, the state says that too.
     assert_eq!(states.last(), Some(&"no_input"), "{states:?}");
@@ -209,6 +236,7 @@ fn bad_frames_over_ipc_are_dropped_counted_and_named_and_the_daemon_keeps_going(
 
 #[test]
 fn a_daemon_killed_mid_run_restarts_from_its_last_accepted_extrinsic() {
+    let _serial = serial();
     let scene = Scene::new("killdaemon");
     let seed = 3;
     let drift = scene.path("drift.json");
@@ -294,6 +322,7 @@ fn a_daemon_killed_mid_run_restarts_from_its_last_accepted_extrinsic() {
 
 #[test]
 fn a_producer_killed_mid_run_leaves_the_extrinsic_held_and_a_new_one_is_picked_up() {
+    let _serial = serial();
     let scene = Scene::new("killproducer");
     let mut daemon = synthetic_daemon(&scene, 2, &["--reset"]);
     let jsonl = scene.path("ext.jsonl");
@@ -356,6 +385,7 @@ fn a_producer_killed_mid_run_leaves_the_extrinsic_held_and_a_new_one_is_picked_u
 
 #[test]
 fn a_schema_mismatch_refuses_to_connect_and_names_both_versions() {
+    let _serial = serial();
     let scene = Scene::new("schema");
     let prefix = Prefix::new(&scene.prefix).expect("prefix");
     let setup = calib_ipc::setup::node(&prefix, "old-build").expect("node");
@@ -374,6 +404,7 @@ fn a_schema_mismatch_refuses_to_connect_and_names_both_versions() {
 
 #[test]
 fn under_a_cpu_hog_frames_are_dropped_and_counted_and_nothing_deadlocks() {
+    let _serial = serial();
     let drive = kitti_drive();
     let scene = Scene::new("hog");
     let latency = scene.path("latency.json");
@@ -432,6 +463,7 @@ fn under_a_cpu_hog_frames_are_dropped_and_counted_and_nothing_deadlocks() {
 
 #[test]
 fn bad_start_inputs_make_the_daemon_refuse_to_start_naming_file_and_line() {
+    let _serial = serial();
     let scene = Scene::new("badstart");
     let state = scene.path("s.state");
     let cases: [(&str, &str, &[&str]); 4] = [
