@@ -11,7 +11,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 
-use crate::producer::{ProducerError, PublishError};
+use crate::producer::{ConnectError, PublishError};
 use crate::services::{EVENT_NEW_SAMPLE, GROUND_TRUTH_BUFFER, Opener};
 use crate::setup::Ipc;
 
@@ -50,8 +50,8 @@ pub fn t_cam_lidar(m: &Extrinsics) -> [f64; 16] {
     ]
 }
 
-fn port(service: &str, e: &dyn std::fmt::Debug) -> ProducerError {
-    ProducerError::Port {
+fn port(service: &str, e: &dyn std::fmt::Debug) -> ConnectError {
+    ConnectError::Port {
         service: service.to_string(),
         reason: format!("{e:?}"),
     }
@@ -64,7 +64,7 @@ pub struct ExtrinsicsPublisher {
 }
 
 impl ExtrinsicsPublisher {
-    pub fn new(opener: &Opener<'_>) -> Result<Self, ProducerError> {
+    pub fn new(opener: &Opener<'_>) -> Result<Self, ConnectError> {
         const S: &str = services::EXTRINSICS;
         let svc = opener.extrinsics()?;
         let ev = opener.events(S)?;
@@ -125,7 +125,7 @@ pub struct ExtrinsicsSubscriber {
 }
 
 impl ExtrinsicsSubscriber {
-    pub fn new(opener: &Opener<'_>) -> Result<Self, ProducerError> {
+    pub fn new(opener: &Opener<'_>) -> Result<Self, ConnectError> {
         const S: &str = services::EXTRINSICS;
         let svc = opener.extrinsics()?;
         let ev = opener.events(S)?;
@@ -194,7 +194,7 @@ pub struct GroundTruthSubscriber {
 }
 
 impl GroundTruthSubscriber {
-    pub fn new(opener: &Opener<'_>) -> Result<Self, ProducerError> {
+    pub fn new(opener: &Opener<'_>) -> Result<Self, ConnectError> {
         const S: &str = services::GROUND_TRUTH;
         let svc = opener.ground_truth()?;
         Ok(GroundTruthSubscriber {

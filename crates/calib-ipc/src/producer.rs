@@ -32,29 +32,29 @@ pub struct ProducerConfig {
     pub max_scan_points: usize,
 }
 
-/// Why the shim could not be created.
+/// Why ports (of the shim, a subscriber or the extrinsics channel) could not be created.
 #[derive(Debug)]
-pub enum ProducerError {
+pub enum ConnectError {
     Open(OpenError),
     Port { service: String, reason: String },
 }
 
-impl fmt::Display for ProducerError {
+impl fmt::Display for ConnectError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            ProducerError::Open(e) => e.fmt(f),
-            ProducerError::Port { service, reason } => {
+            ConnectError::Open(e) => e.fmt(f),
+            ConnectError::Port { service, reason } => {
                 write!(f, "creating a port on {service:?}: {reason}")
             }
         }
     }
 }
 
-impl std::error::Error for ProducerError {}
+impl std::error::Error for ConnectError {}
 
-impl From<OpenError> for ProducerError {
+impl From<OpenError> for ConnectError {
     fn from(e: OpenError) -> Self {
-        ProducerError::Open(e)
+        ConnectError::Open(e)
     }
 }
 
@@ -112,8 +112,8 @@ struct Channel<
     notifier: Notifier<Ipc>,
 }
 
-fn port_error(service: &str) -> impl Fn(&dyn fmt::Debug) -> ProducerError + '_ {
-    move |e| ProducerError::Port {
+fn port_error(service: &str) -> impl Fn(&dyn fmt::Debug) -> ConnectError + '_ {
+    move |e| ConnectError::Port {
         service: service.to_string(),
         reason: format!("{e:?}"),
     }
@@ -130,7 +130,7 @@ pub struct SensorProducer {
 }
 
 impl SensorProducer {
-    pub fn new(opener: &Opener<'_>, cfg: ProducerConfig) -> Result<Self, ProducerError> {
+    pub fn new(opener: &Opener<'_>, cfg: ProducerConfig) -> Result<Self, ConnectError> {
         let cam = opener.camera_frames()?;
         let cam_ev = opener.events(services::CAMERA_FRAMES)?;
         let lid = opener.lidar_scans()?;
@@ -389,7 +389,7 @@ pub struct GroundTruthPublisher {
 }
 
 impl GroundTruthPublisher {
-    pub fn new(opener: &Opener<'_>) -> Result<Self, ProducerError> {
+    pub fn new(opener: &Opener<'_>) -> Result<Self, ConnectError> {
         let svc = opener.ground_truth()?;
         let ev = opener.events(services::GROUND_TRUTH)?;
         Ok(GroundTruthPublisher {

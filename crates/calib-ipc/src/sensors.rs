@@ -5,7 +5,7 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::sample::Sample;
 
-use crate::producer::ProducerError;
+use crate::producer::ConnectError;
 use crate::services::{EVENT_NOTIFIER_DEAD, Opener, SENSOR_BUFFER};
 use crate::setup::Ipc;
 
@@ -43,15 +43,15 @@ pub fn drain(listener: &Listener<Ipc>) -> Drained {
     d
 }
 
-fn port(service: &str, e: &dyn std::fmt::Debug) -> ProducerError {
-    ProducerError::Port {
+fn port(service: &str, e: &dyn std::fmt::Debug) -> ConnectError {
+    ConnectError::Port {
         service: service.to_string(),
         reason: format!("{e:?}"),
     }
 }
 
 impl SensorSubscriber {
-    pub fn new(opener: &Opener<'_>) -> Result<Self, ProducerError> {
+    pub fn new(opener: &Opener<'_>) -> Result<Self, ConnectError> {
         let cam = opener.camera_frames()?;
         let lid = opener.lidar_scans()?;
         let info = opener.camera_info()?;
