@@ -45,3 +45,37 @@ fn score_profile_runs_on_kitti() {
     let text = run_example("score_profile", &[drive.as_os_str(), OsStr::new("2")]);
     assert!(text.contains("fine map"), "{text}");
 }
+
+#[test]
+fn fusion_subscriber_gets_the_current_extrinsic_from_a_running_daemon() {
+    let scene = calib_system_tests::procs::Scene::new("fusion");
+    let drive = kitti_drive();
+    let mut daemon = scene.spawn(
+        "calibrator-daemon",
+        "daemon.log",
+        &[
+            "--initial-extrinsic",
+            drive.to_str().expect("utf-8"),
+            "--reset",
+            "--state",
+            scene.path("s.state").to_str().expect("utf-8"),
+        ],
+    );
+    let text = run_example("fusion_subscriber", &[OsStr::new(&scene.prefix)]);
+    daemon.interrupt();
+    assert!(text.contains("state initial"), "{text}");
+    // KITTI's calibration maps the LiDAR's forward axis onto the camera's optical axis: a point 10 m
+    // ahead lands about 10 m in front of the camera, a few cm off centre.
+    let line = text
+        .lines()
+        .find(|l| l.contains("in the camera frame"))
+        .unwrap_or_else(|| panic!("{text}"));
+    let z: f64 = line
+        .split("is at (")
+        .nth(1)
+        .and_then(|s| s.split(')').next())
+        .and_then(|s| s.split(", ").nth(2))
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("unparsable {line}"));
+    assert!((z - 10.0).abs() < 0.5, "{line}");
+}
