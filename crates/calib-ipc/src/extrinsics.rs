@@ -50,13 +50,6 @@ pub fn t_cam_lidar(m: &Extrinsics) -> [f64; 16] {
     ]
 }
 
-fn port(service: &str, e: &dyn std::fmt::Debug) -> ConnectError {
-    ConnectError::Port {
-        service: service.to_string(),
-        reason: format!("{e:?}"),
-    }
-}
-
 /// The daemon's end of the channel.
 pub struct ExtrinsicsPublisher {
     publisher: Publisher<Ipc, Extrinsics, ()>,
@@ -74,17 +67,17 @@ impl ExtrinsicsPublisher {
                 // One message is written at a time.
                 .max_loaned_samples(1)
                 .create()
-                .map_err(|e| port(S, &e))?,
-            notifier: ev.notifier_builder().create().map_err(|e| port(S, &e))?,
+                .map_err(|e| ConnectError::port(S, &e))?,
+            notifier: ev
+                .notifier_builder()
+                .create()
+                .map_err(|e| ConnectError::port(S, &e))?,
         })
     }
 
     /// Publish and announce; returns the number of subscribers reached.
     pub fn publish(&self, m: &Extrinsics) -> Result<usize, PublishError> {
-        let err = |e: &dyn std::fmt::Debug| PublishError::Transport {
-            service: services::EXTRINSICS,
-            reason: format!("{e:?}"),
-        };
+        let err = |e: &dyn std::fmt::Debug| PublishError::transport(services::EXTRINSICS, e);
         let s = self.publisher.loan_uninit().map_err(|e| err(&e))?;
         let n = s.write_payload(*m).send().map_err(|e| err(&e))?;
         self.notifier
@@ -116,6 +109,15 @@ impl std::fmt::Display for ReceiveError {
 
 impl std::error::Error for ReceiveError {}
 
+impl ReceiveError {
+    fn new(service: &'static str, e: &dyn std::fmt::Debug) -> Self {
+        ReceiveError {
+            service,
+            reason: format!("{e:?}"),
+        }
+    }
+}
+
 /// The library a fusion process links to follow the extrinsics: the newest value, and a way to wait
 /// for the next one (or attach [`ExtrinsicsSubscriber::listener`] to its own WaitSet).
 pub struct ExtrinsicsSubscriber {
@@ -135,8 +137,11 @@ impl ExtrinsicsSubscriber {
                 .subscriber_builder()
                 .buffer_size(1)
                 .create()
-                .map_err(|e| port(S, &e))?,
-            listener: ev.listener_builder().create().map_err(|e| port(S, &e))?,
+                .map_err(|e| ConnectError::port(S, &e))?,
+            listener: ev
+                .listener_builder()
+                .create()
+                .map_err(|e| ConnectError::port(S, &e))?,
             latest: None,
         })
     }
@@ -149,10 +154,7 @@ impl ExtrinsicsSubscriber {
                 Ok(Some(s)) => out.push(*s.payload()),
                 Ok(None) => break,
                 Err(e) => {
-                    return Err(ReceiveError {
-                        service: services::EXTRINSICS,
-                        reason: format!("{e:?}"),
-                    });
+                    return Err(ReceiveError::new(services::EXTRINSICS, &e));
                 }
             }
         }
@@ -175,10 +177,7 @@ impl ExtrinsicsSubscriber {
         }
         self.listener
             .timed_wait(|_| {}, timeout)
-            .map_err(|e| ReceiveError {
-                service: services::EXTRINSICS,
-                reason: format!("{e:?}"),
-            })?;
+            .map_err(|e| ReceiveError::new(services::EXTRINSICS, &e))?;
         self.poll()
     }
 
@@ -202,7 +201,7 @@ impl GroundTruthSubscriber {
                 .subscriber_builder()
                 .buffer_size(GROUND_TRUTH_BUFFER)
                 .create()
-                .map_err(|e| port(S, &e))?,
+                .map_err(|e| ConnectError::port(S, &e))?,
         })
     }
 
@@ -213,10 +212,7 @@ impl GroundTruthSubscriber {
                 Ok(Some(s)) => f(s.payload()),
                 Ok(None) => return Ok(()),
                 Err(e) => {
-                    return Err(ReceiveError {
-                        service: services::GROUND_TRUTH,
-                        reason: format!("{e:?}"),
-                    });
+                    return Err(ReceiveError::new(services::GROUND_TRUTH, &e));
                 }
             }
         }

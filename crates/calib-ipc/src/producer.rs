@@ -95,10 +95,13 @@ impl fmt::Display for PublishError {
 
 impl std::error::Error for PublishError {}
 
-fn transport(service: &'static str) -> impl Fn(&dyn fmt::Debug) -> PublishError {
-    move |e| PublishError::Transport {
-        service,
-        reason: format!("{e:?}"),
+impl PublishError {
+    /// iceoryx2 refused a loan, send or notify on `service`.
+    pub fn transport(service: &'static str, e: &dyn fmt::Debug) -> Self {
+        PublishError::Transport {
+            service,
+            reason: format!("{e:?}"),
+        }
     }
 }
 
@@ -112,10 +115,13 @@ struct Channel<
     notifier: Notifier<Ipc>,
 }
 
-fn port_error(service: &str) -> impl Fn(&dyn fmt::Debug) -> ConnectError + '_ {
-    move |e| ConnectError::Port {
-        service: service.to_string(),
-        reason: format!("{e:?}"),
+impl ConnectError {
+    /// iceoryx2 refused to create a port on `service`.
+    pub fn port(service: &str, e: &dyn fmt::Debug) -> Self {
+        ConnectError::Port {
+            service: service.to_string(),
+            reason: format!("{e:?}"),
+        }
     }
 }
 
@@ -146,11 +152,11 @@ impl SensorProducer {
                 // One frame is written at a time.
                 .max_loaned_samples(1)
                 .create()
-                .map_err(|e| port_error(services::CAMERA_FRAMES)(&e))?,
+                .map_err(|e| ConnectError::port(services::CAMERA_FRAMES, &e))?,
             notifier: cam_ev
                 .notifier_builder()
                 .create()
-                .map_err(|e| port_error(services::CAMERA_FRAMES)(&e))?,
+                .map_err(|e| ConnectError::port(services::CAMERA_FRAMES, &e))?,
             service: cam,
         };
         let lidar = Channel {
@@ -160,11 +166,11 @@ impl SensorProducer {
                 .allocation_strategy(AllocationStrategy::Static)
                 .max_loaned_samples(1)
                 .create()
-                .map_err(|e| port_error(services::LIDAR_SCANS)(&e))?,
+                .map_err(|e| ConnectError::port(services::LIDAR_SCANS, &e))?,
             notifier: lid_ev
                 .notifier_builder()
                 .create()
-                .map_err(|e| port_error(services::LIDAR_SCANS)(&e))?,
+                .map_err(|e| ConnectError::port(services::LIDAR_SCANS, &e))?,
             service: lid,
         };
         let info = Channel {
@@ -172,11 +178,11 @@ impl SensorProducer {
                 .publisher_builder()
                 .max_loaned_samples(1)
                 .create()
-                .map_err(|e| port_error(services::CAMERA_INFO)(&e))?,
+                .map_err(|e| ConnectError::port(services::CAMERA_INFO, &e))?,
             notifier: info_ev
                 .notifier_builder()
                 .create()
-                .map_err(|e| port_error(services::CAMERA_INFO)(&e))?,
+                .map_err(|e| ConnectError::port(services::CAMERA_INFO, &e))?,
             service: info,
         };
         Ok(SensorProducer {
@@ -207,8 +213,10 @@ impl SensorProducer {
             .info
             .publisher
             .loan_uninit()
-            .map_err(|e| transport(S)(&e))?;
-        s.write_payload(info).send().map_err(|e| transport(S)(&e))?;
+            .map_err(|e| PublishError::transport(S, &e))?;
+        s.write_payload(info)
+            .send()
+            .map_err(|e| PublishError::transport(S, &e))?;
         self.info.notify(S)
     }
 
@@ -264,7 +272,7 @@ impl SensorProducer {
             .camera
             .publisher
             .loan_slice(len)
-            .map_err(|e| transport(S)(&e))?;
+            .map_err(|e| PublishError::transport(S, &e))?;
         fill(s.payload_mut())?;
         let header = CameraFrameHeader {
             schema_version: SCHEMA_VERSION,
@@ -278,7 +286,7 @@ impl SensorProducer {
             pixel_format,
         };
         *s.user_header_mut() = header;
-        s.send().map_err(|e| transport(S)(&e))?;
+        s.send().map_err(|e| PublishError::transport(S, &e))?;
         self.camera_seq += 1;
         self.camera.notify(S)?;
         // A consumer that joined since the camera info was sent (a restarted daemon) receives it
@@ -306,7 +314,7 @@ impl SensorProducer {
             .lidar
             .publisher
             .loan_slice_uninit(count)
-            .map_err(|e| transport(S)(&e))?;
+            .map_err(|e| PublishError::transport(S, &e))?;
         let mut s = s.write_from_fn(point);
         let header = LidarScanHeader {
             schema_version: SCHEMA_VERSION,
@@ -320,7 +328,7 @@ impl SensorProducer {
             reserved: 0,
         };
         *s.user_header_mut() = header;
-        s.send().map_err(|e| transport(S)(&e))?;
+        s.send().map_err(|e| PublishError::transport(S, &e))?;
         self.lidar_seq += 1;
         self.lidar.notify(S)?;
         Ok(header)
@@ -342,10 +350,10 @@ impl SensorProducer {
             .lidar
             .publisher
             .loan_slice_uninit(points.len())
-            .map_err(|e| transport(S)(&e))?;
+            .map_err(|e| PublishError::transport(S, &e))?;
         let mut s = s.write_from_fn(|i| points[i]);
         *s.user_header_mut() = header;
-        s.send().map_err(|e| transport(S)(&e))?;
+        s.send().map_err(|e| PublishError::transport(S, &e))?;
         self.lidar.notify(S)
     }
 
@@ -360,10 +368,10 @@ impl SensorProducer {
             .camera
             .publisher
             .loan_slice_uninit(bytes.len())
-            .map_err(|e| transport(S)(&e))?;
+            .map_err(|e| PublishError::transport(S, &e))?;
         let mut s = s.write_from_slice(bytes);
         *s.user_header_mut() = header;
-        s.send().map_err(|e| transport(S)(&e))?;
+        s.send().map_err(|e| PublishError::transport(S, &e))?;
         self.camera.notify(S)
     }
 }
@@ -375,7 +383,7 @@ impl<P: ?Sized + fmt::Debug + ZeroCopySend + IceoryxSend + 'static, H: fmt::Debu
         self.notifier
             .notify_with_custom_event_id(EventId::new(EVENT_NEW_SAMPLE))
             .map(|_| ())
-            .map_err(|e| transport(service)(&e))
+            .map_err(|e| PublishError::transport(service, &e))
     }
 
     fn publisher_subscribers(&self) -> usize {
@@ -398,11 +406,11 @@ impl GroundTruthPublisher {
                     .publisher_builder()
                     .max_loaned_samples(1)
                     .create()
-                    .map_err(|e| port_error(services::GROUND_TRUTH)(&e))?,
+                    .map_err(|e| ConnectError::port(services::GROUND_TRUTH, &e))?,
                 notifier: ev
                     .notifier_builder()
                     .create()
-                    .map_err(|e| port_error(services::GROUND_TRUTH)(&e))?,
+                    .map_err(|e| ConnectError::port(services::GROUND_TRUTH, &e))?,
                 service: svc,
             },
         })
@@ -414,7 +422,7 @@ impl GroundTruthPublisher {
             .channel
             .publisher
             .loan_uninit()
-            .map_err(|e| transport(S)(&e))?;
+            .map_err(|e| PublishError::transport(S, &e))?;
         s.write_payload(TrueExtrinsic {
             schema_version: SCHEMA_VERSION,
             reserved: 0,
@@ -422,7 +430,7 @@ impl GroundTruthPublisher {
             t_cam_lidar,
         })
         .send()
-        .map_err(|e| transport(S)(&e))?;
+        .map_err(|e| PublishError::transport(S, &e))?;
         self.channel.notify(S)
     }
 }

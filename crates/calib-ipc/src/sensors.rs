@@ -43,13 +43,6 @@ pub fn drain(listener: &Listener<Ipc>) -> Drained {
     d
 }
 
-fn port(service: &str, e: &dyn std::fmt::Debug) -> ConnectError {
-    ConnectError::Port {
-        service: service.to_string(),
-        reason: format!("{e:?}"),
-    }
-}
-
 impl SensorSubscriber {
     pub fn new(opener: &Opener<'_>) -> Result<Self, ConnectError> {
         let cam = opener.camera_frames()?;
@@ -61,29 +54,29 @@ impl SensorSubscriber {
                 .subscriber_builder()
                 .buffer_size(SENSOR_BUFFER)
                 .create()
-                .map_err(|e| port(services::CAMERA_FRAMES, &e))?,
+                .map_err(|e| ConnectError::port(services::CAMERA_FRAMES, &e))?,
             camera_events: ev(services::CAMERA_FRAMES)?
                 .listener_builder()
                 .create()
-                .map_err(|e| port(services::CAMERA_FRAMES, &e))?,
+                .map_err(|e| ConnectError::port(services::CAMERA_FRAMES, &e))?,
             lidar: lid
                 .subscriber_builder()
                 .buffer_size(SENSOR_BUFFER)
                 .create()
-                .map_err(|e| port(services::LIDAR_SCANS, &e))?,
+                .map_err(|e| ConnectError::port(services::LIDAR_SCANS, &e))?,
             lidar_events: ev(services::LIDAR_SCANS)?
                 .listener_builder()
                 .create()
-                .map_err(|e| port(services::LIDAR_SCANS, &e))?,
+                .map_err(|e| ConnectError::port(services::LIDAR_SCANS, &e))?,
             info: info
                 .subscriber_builder()
                 .buffer_size(1)
                 .create()
-                .map_err(|e| port(services::CAMERA_INFO, &e))?,
+                .map_err(|e| ConnectError::port(services::CAMERA_INFO, &e))?,
             info_events: ev(services::CAMERA_INFO)?
                 .listener_builder()
                 .create()
-                .map_err(|e| port(services::CAMERA_INFO, &e))?,
+                .map_err(|e| ConnectError::port(services::CAMERA_INFO, &e))?,
         })
     }
 }
