@@ -52,7 +52,7 @@ fn assert_never_worse(name: &str, r: &Run) {
 fn synthetic_drift_runs_never_publish_a_worse_extrinsic() {
     for seed in [1, 3] {
         let src = FrameSource::synthetic(seed, 40);
-        let drift = Drift::paper_protocol(seed, 40, 1.0, 0.05, 0.5, 10);
+        let drift = Drift::paper(seed, 40);
         let r = run(&src, &drift, 40);
         assert!(
             !changes(&r).is_empty(),
@@ -66,7 +66,7 @@ fn synthetic_drift_runs_never_publish_a_worse_extrinsic() {
 fn kitti_drift_run_never_publishes_a_worse_extrinsic() {
     let src = FrameSource::kitti_raw(&kitti_drive()).expect("KITTI drive");
     let n = src.len() * 3;
-    let drift = Drift::paper_protocol(1, n as u64, 1.0, 0.05, 0.5, 10);
+    let drift = Drift::paper(1, n as u64);
     let r = run(&src, &drift, n);
     assert!(
         !changes(&r).is_empty(),

@@ -20,7 +20,7 @@ fn kitti_without_drift_the_published_extrinsic_stays_within_noise() {
 fn kitti_paper_protocol_is_never_worse_than_doing_nothing() {
     let source = FrameSource::kitti_raw(&kitti_drive()).expect("KITTI drive opens");
     let n = source.len();
-    let drift = Drift::paper_protocol(1, n as u64, 1.0, 0.05, 0.5, 10);
+    let drift = Drift::paper(1, n as u64);
     let r = run(&source, &drift, n);
     let est = mean_axis_deg(&r.errors, 10);
     let none = mean_axis_deg(&r.uncorrected, 10);

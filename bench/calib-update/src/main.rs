@@ -47,7 +47,7 @@ fn main() -> Result<()> {
         .collect::<Result<_, _>>()?;
     let t_calib = source.t_calib();
     let total_frames = frames.len() * args.loops;
-    let drift = Drift::paper_protocol(args.drift_seed, total_frames as u64, 1.0, 0.05, 0.5, 10);
+    let drift = Drift::paper(args.drift_seed, total_frames as u64);
     let scans: Vec<Vec<[f32; 4]>> = (0..total_frames)
         .map(|f| {
             let mut s = frames[f % frames.len()].scan.clone();

@@ -102,6 +102,26 @@ impl Drift {
         serde_json::to_string_pretty(&raw).unwrap_or_default()
     }
 
+    /// The paper's KITTI protocol as every tool runs it (`--paper-drift SEED`): 1° about each axis and
+    /// 5 cm at frame 0, then 0.5° more about each axis every 10 frames.
+    pub fn paper(seed: u64, frames: u64) -> Self {
+        Self::paper_protocol(seed, frames, 1.0, 0.05, 0.5, 10)
+    }
+
+    /// The drift a tool was asked for: a DRIFT.json file, else the paper's protocol with a seed, else
+    /// none.
+    pub fn select(
+        file: Option<&Path>,
+        paper_seed: Option<u64>,
+        frames: u64,
+    ) -> Result<Self, ReadError> {
+        match (file, paper_seed) {
+            (Some(p), _) => Self::read(p),
+            (None, Some(seed)) => Ok(Self::paper(seed, frames)),
+            (None, None) => Ok(Self::none()),
+        }
+    }
+
     /// The paper's protocol: at frame 0, `rot_deg` about each camera axis with random signs plus a
     /// translation of `trans_m` in a random direction; then every `every` frames another `step_deg`
     /// about each axis with fresh random signs, accumulating, up to frame `frames`.
@@ -213,7 +233,7 @@ mod tests {
 
     #[test]
     fn parse_roundtrip_and_lookup() {
-        let d = Drift::paper_protocol(3, 40, 1.0, 0.05, 0.5, 10);
+        let d = Drift::paper(3, 40);
         assert_eq!(d.events.len(), 4);
         let back = Drift::parse(Path::new("d.json"), &d.to_json()).expect("roundtrip");
         assert_eq!(back.events.len(), 4);

@@ -28,7 +28,59 @@ pub enum FrameSource {
     },
 }
 
+/// Why a tool's frame source could not be opened.
+#[derive(Debug)]
+pub enum SourceError {
+    Read(ReadError),
+    /// A bad `--frames` value (the text says what is wrong).
+    Frames(String),
+}
+
+impl std::fmt::Display for SourceError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            SourceError::Read(e) => e.fmt(f),
+            SourceError::Frames(e) => f.write_str(e),
+        }
+    }
+}
+
+impl std::error::Error for SourceError {}
+
 impl FrameSource {
+    /// The frames a tool replays: the KITTI raw drive at `kitti` (all of it, or `--frames A..B`), else
+    /// `--frames N` (default 60) frames of the synthetic street of `synthetic_seed`.
+    pub fn select(
+        kitti: Option<&Path>,
+        synthetic_seed: u64,
+        frames: Option<&str>,
+    ) -> Result<(Self, std::ops::Range<usize>), SourceError> {
+        match kitti {
+            Some(dir) => {
+                let src = Self::kitti_raw(dir).map_err(SourceError::Read)?;
+                let range = parse_frame_range(frames, src.len()).map_err(SourceError::Frames)?;
+                Ok((src, range))
+            }
+            None => {
+                let n = match frames {
+                    None => 60,
+                    Some(s) => s.parse::<usize>().map_err(|_| {
+                        SourceError::Frames(format!("--frames {s:?}: expected a frame count"))
+                    })?,
+                };
+                Ok((Self::synthetic(synthetic_seed, n), 0..n))
+            }
+        }
+    }
+
+    /// Capture time of frame `j` (seconds), without loading it.
+    pub fn stamp_s(&self, j: usize) -> f64 {
+        match self {
+            FrameSource::Kitti(d) => d.frames[j].stamp_s,
+            FrameSource::Synthetic { world, .. } => world.stamp_s(j),
+        }
+    }
+
     pub fn kitti_raw(dir: &Path) -> Result<Self, ReadError> {
         Ok(FrameSource::Kitti(RawDrive::open(dir)?))
     }

@@ -311,8 +311,13 @@ impl SyntheticWorld {
         SyntheticFrame {
             scan: self.scan(i, origin, &active),
             image: self.render(i, origin, &active),
-            stamp_s: i as f64 / self.rate_hz,
+            stamp_s: self.stamp_s(i),
         }
+    }
+
+    /// Capture time of frame `i` (seconds).
+    pub fn stamp_s(&self, i: usize) -> f64 {
+        i as f64 / self.rate_hz
     }
 
     fn scan(&self, i: usize, origin: Vector3<f32>, active: &[usize]) -> Vec<[f32; 4]> {

@@ -74,32 +74,19 @@ fn main() {
 }
 
 fn run(args: Args) -> Result<()> {
-    let (source, range) = match (&args.kitti_raw, args.synthetic) {
-        (Some(dir), None) => {
-            let src = FrameSource::kitti_raw(dir)?;
-            let range = parse_range(args.frames.as_deref(), src.len())?;
-            (src, range)
-        }
-        (None, Some(seed)) => {
-            let n = match args.frames.as_deref() {
-                None => 60,
-                Some(s) => s
-                    .parse::<usize>()
-                    .with_context(|| format!("--frames {s:?}: expected a frame count"))?,
-            };
-            (FrameSource::synthetic(seed, n), 0..n)
-        }
-        _ => bail!("give exactly one of --kitti-raw DRIVE_DIR or --synthetic SEED"),
-    };
+    if args.kitti_raw.is_some() == args.synthetic.is_some() {
+        bail!("give exactly one of --kitti-raw DRIVE_DIR or --synthetic SEED");
+    }
+    let (source, range) = FrameSource::select(
+        args.kitti_raw.as_deref(),
+        args.synthetic.unwrap_or(1),
+        args.frames.as_deref(),
+    )?;
     if args.loops == 0 {
         bail!("--loops must be at least 1");
     }
     let total = range.len() * args.loops;
-    let drift = match (&args.drift, args.paper_drift) {
-        (Some(p), _) => Drift::read(p)?,
-        (None, Some(seed)) => Drift::paper_protocol(seed, total as u64, 1.0, 0.05, 0.5, 10),
-        (None, None) => Drift::none(),
-    };
+    let drift = Drift::select(args.drift.as_deref(), args.paper_drift, total as u64)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     if args.paper_drift.is_some() {
@@ -225,8 +212,4 @@ fn apply_override(cfg: &mut EstimatorConfig, kv: &str) -> Result<()> {
         .with_context(|| format!("--set {kv:?}: value is not a number"))?;
     cfg.set(key, v)
         .map_err(|e| anyhow::anyhow!("--set {kv:?}: {e}"))
-}
-
-fn parse_range(s: Option<&str>, len: usize) -> Result<std::ops::Range<usize>> {
-    calib_datasets::parse_frame_range(s, len).map_err(|e| anyhow::anyhow!(e))
 }

@@ -266,7 +266,6 @@ fn main_loop(
     let mut last_input_ns = now_ns();
     let mut no_input_signalled = false;
     let timeout_ns = dcfg.input_timeout_ms * 1_000_000;
-    let mut failure: Option<anyhow::Error> = None;
 
     let take_info = |info: &mut Option<CameraInfo>| {
         while let Ok(Some(s)) = sensors.info.receive() {
@@ -427,13 +426,10 @@ fn main_loop(
         }
         CallbackProgression::Continue
     };
-    if let Err(e) = waitset.wait_and_process(cb) {
-        failure = Some(anyhow::anyhow!("WaitSet failed: {e:?}"));
-    }
-    match failure {
-        Some(e) => Err(e),
-        None => Ok(()),
-    }
+    waitset
+        .wait_and_process(cb)
+        .map_err(|e| anyhow::anyhow!("WaitSet failed: {e:?}"))?;
+    Ok(())
 }
 
 fn queue(inbox: &Inbox<Job, CameraInfo>, counters: &Mutex<Counters>, job: Job) {

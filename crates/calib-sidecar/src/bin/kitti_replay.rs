@@ -84,38 +84,19 @@ fn parse_rate(s: &str) -> Result<Rate> {
     })
 }
 
-fn parse_range(s: Option<&str>, len: usize) -> Result<std::ops::Range<usize>> {
-    calib_datasets::parse_frame_range(s, len).map_err(|e| anyhow::anyhow!(e))
-}
-
 fn run(args: Args) -> Result<()> {
     let prefix = Prefix::new(&args.prefix)?;
     let rate = parse_rate(&args.rate)?;
     if args.loops == 0 {
         bail!("--loops must be at least 1");
     }
-    let (source, range) = match (&args.kitti_raw, args.synthetic) {
-        (Some(dir), _) => {
-            let src = FrameSource::kitti_raw(dir)?;
-            let range = parse_range(args.frames.as_deref(), src.len())?;
-            (src, range)
-        }
-        (None, seed) => {
-            let n = match args.frames.as_deref() {
-                None => 60,
-                Some(s) => s
-                    .parse::<usize>()
-                    .with_context(|| format!("--frames {s:?}: expected a frame count"))?,
-            };
-            (FrameSource::synthetic(seed.unwrap_or(1), n), 0..n)
-        }
-    };
+    let (source, range) = FrameSource::select(
+        args.kitti_raw.as_deref(),
+        args.synthetic.unwrap_or(1),
+        args.frames.as_deref(),
+    )?;
     let total = range.len() * args.loops;
-    let drift = match (&args.drift, args.paper_drift) {
-        (Some(p), _) => Drift::read(p)?,
-        (None, Some(seed)) => Drift::paper_protocol(seed, total as u64, 1.0, 0.05, 0.5, 10),
-        (None, None) => Drift::none(),
-    };
+    let drift = Drift::select(args.drift.as_deref(), args.paper_drift, total as u64)?;
     let k = source.intrinsics();
     let t_calib = source.t_calib();
 
@@ -182,11 +163,7 @@ fn run(args: Args) -> Result<()> {
             FrameSource::Synthetic { .. } => Some(source.load(j)?),
             FrameSource::Kitti(_) => None,
         };
-        let stamp_s = match (&source, &synthetic) {
-            (_, Some(fr)) => fr.stamp_s,
-            (FrameSource::Kitti(drive), None) => drive.frames[j].stamp_s,
-            (FrameSource::Synthetic { .. }, None) => unreachable!("loaded above"),
-        };
+        let stamp_s = source.stamp_s(j);
         // The schedule is absolute, so it does not drift; recorded stamps restart each loop.
         let due = stamp_s;
         let wait_until = match rate {
@@ -210,8 +187,8 @@ fn run(args: Args) -> Result<()> {
         let stamp_ns = (stamp_s * 1e9).round() as u64;
         let scan_seq = producer.next_scan_sequence();
         truth.publish(scan_seq, pose_to_row_major(&(d * t_calib)))?;
-        match &source {
-            FrameSource::Kitti(drive) => {
+        match (&source, synthetic) {
+            (FrameSource::Kitti(drive), _) => {
                 let files = &drive.frames[j];
                 let png = std::fs::read(&files.image)
                     .with_context(|| format!("reading {}", files.image.display()))?;
@@ -237,10 +214,8 @@ fn run(args: Args) -> Result<()> {
                     .publish_scan_with(n, stamp_ns, |i| m.apply(velodyne_point(&bytes, i)))
                     .with_context(|| format!("{}", files.scan.display()))?;
             }
-            FrameSource::Synthetic { .. } => {
-                let Some(frame) = synthetic else {
-                    unreachable!("loaded above")
-                };
+            (FrameSource::Synthetic { .. }, frame) => {
+                let frame = frame.map_or_else(|| source.load(j), Ok)?;
                 let fmt = match frame.image.format {
                     calib_core::PixelFormat::Gray8 => PIXEL_GRAY8,
                     calib_core::PixelFormat::Rgb8 => PIXEL_RGB8,
