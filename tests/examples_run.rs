@@ -50,17 +50,7 @@ fn score_profile_runs_on_kitti() {
 fn fusion_subscriber_gets_the_current_extrinsic_from_a_running_daemon() {
     let scene = calib_system_tests::procs::Scene::new("fusion");
     let drive = kitti_drive();
-    let mut daemon = scene.spawn(
-        "calibrator-daemon",
-        "daemon.log",
-        &[
-            "--initial-extrinsic",
-            drive.to_str().expect("utf-8"),
-            "--reset",
-            "--state",
-            scene.path("s.state").to_str().expect("utf-8"),
-        ],
-    );
+    let mut daemon = scene.daemon("daemon.log", &drive, &["--reset"]);
     let text = run_example("fusion_subscriber", &[OsStr::new(&scene.prefix)]);
     daemon.interrupt();
     assert!(text.contains("state initial"), "{text}");

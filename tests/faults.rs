@@ -36,18 +36,7 @@ fn counters(path: &std::path::Path) -> serde_json::Value {
 fn synthetic_daemon(scene: &Scene, seed: u64, extra: &[&str]) -> calib_system_tests::procs::Proc {
     let initial = scene.path("initial.json");
     write_extrinsic(&initial, &SyntheticWorld::new(seed).t_cam_lidar);
-    let state = scene.path("daemon.state");
-    let latency = scene.path("latency.json");
-    let mut args = vec![
-        "--initial-extrinsic",
-        initial.to_str().expect("utf-8"),
-        "--state",
-        state.to_str().expect("utf-8"),
-        "--latency-report",
-        latency.to_str().expect("utf-8"),
-    ];
-    args.extend_from_slice(extra);
-    scene.spawn("calibrator-daemon", "daemon.log", &args)
+    scene.daemon("daemon.log", &initial, extra)
 }
 
 #[test]
@@ -55,17 +44,7 @@ fn bad_frames_over_ipc_are_dropped_counted_and_named_and_the_daemon_keeps_going(
     let _serial = serial();
     let scene = Scene::new("badinput");
     let mut daemon = synthetic_daemon(&scene, 1, &["--reset"]);
-    let jsonl = scene.path("ext.jsonl");
-    let mut listener = scene.spawn(
-        "extrinsics-listen",
-        "listener.log",
-        &[
-            "--jsonl",
-            jsonl.to_str().expect("utf-8"),
-            "--idle-exit",
-            "4",
-        ],
-    );
+    let (mut listener, jsonl) = scene.listener("ext", &["--idle-exit", "4"]);
 
     // This test process is the producer: it publishes what a broken driver might.
     let prefix = Prefix::new(&scene.prefix).expect("prefix");
@@ -269,17 +248,7 @@ fn a_daemon_killed_mid_run_restarts_from_its_last_accepted_extrinsic() {
     daemon.crash();
     // Restart without --reset: it must come back with the persisted extrinsic, while the replay runs on.
     let mut daemon = synthetic_daemon(&scene, seed, &[]);
-    let jsonl = scene.path("after.jsonl");
-    let mut listener = scene.spawn(
-        "extrinsics-listen",
-        "listener.log",
-        &[
-            "--jsonl",
-            jsonl.to_str().expect("utf-8"),
-            "--until-frame",
-            "40",
-        ],
-    );
+    let (mut listener, jsonl) = scene.listener("after", &["--until-frame", "40"]);
     assert_eq!(
         listener.wait(Duration::from_secs(60)),
         Some(0),
@@ -325,17 +294,7 @@ fn a_producer_killed_mid_run_leaves_the_extrinsic_held_and_a_new_one_is_picked_u
     let _serial = serial();
     let scene = Scene::new("killproducer");
     let mut daemon = synthetic_daemon(&scene, 2, &["--reset"]);
-    let jsonl = scene.path("ext.jsonl");
-    let mut listener = scene.spawn(
-        "extrinsics-listen",
-        "listener.log",
-        &[
-            "--jsonl",
-            jsonl.to_str().expect("utf-8"),
-            "--idle-exit",
-            "6",
-        ],
-    );
+    let (mut listener, jsonl) = scene.listener("ext", &["--idle-exit", "6"]);
     let args = ["--synthetic", "2", "--frames", "40", "--rate", "4"];
     let mut replay = scene.spawn("kitti-replay", "replay1.log", &args);
     eventually(Duration::from_secs(60), "frames flow", || {
@@ -408,19 +367,7 @@ fn under_a_cpu_hog_frames_are_dropped_and_counted_and_nothing_deadlocks() {
     let drive = kitti_drive();
     let scene = Scene::new("hog");
     let latency = scene.path("latency.json");
-    let mut daemon = scene.spawn(
-        "calibrator-daemon",
-        "daemon.log",
-        &[
-            "--initial-extrinsic",
-            drive.to_str().expect("utf-8"),
-            "--reset",
-            "--state",
-            scene.path("s.state").to_str().expect("utf-8"),
-            "--latency-report",
-            latency.to_str().expect("utf-8"),
-        ],
-    );
+    let mut daemon = scene.daemon("daemon.log", &drive, &["--reset"]);
     // Both cores busy beside the daemon.
     let hogs: Vec<_> = (0..2)
         .map(|_| {
@@ -465,7 +412,6 @@ fn under_a_cpu_hog_frames_are_dropped_and_counted_and_nothing_deadlocks() {
 fn bad_start_inputs_make_the_daemon_refuse_to_start_naming_file_and_line() {
     let _serial = serial();
     let scene = Scene::new("badstart");
-    let state = scene.path("s.state");
     let cases: [(&str, &str, &[&str]); 4] = [
         (
             "truncated.json",
@@ -489,17 +435,7 @@ fn bad_start_inputs_make_the_daemon_refuse_to_start_naming_file_and_line() {
         if !text.is_empty() {
             std::fs::write(&p, text).expect("write");
         }
-        let mut d = scene.spawn(
-            "calibrator-daemon",
-            &format!("{name}.log"),
-            &[
-                "--initial-extrinsic",
-                p.to_str().expect("utf-8"),
-                "--state",
-                state.to_str().expect("utf-8"),
-                "--reset",
-            ],
-        );
+        let mut d = scene.daemon(&format!("{name}.log"), &p, &["--reset"]);
         assert_eq!(d.wait(Duration::from_secs(20)), Some(1), "{name}");
         let log = d.log_text();
         for n in needles {
@@ -515,17 +451,10 @@ fn bad_start_inputs_make_the_daemon_refuse_to_start_naming_file_and_line() {
     .expect("write");
     let initial = scene.path("ok.json");
     write_extrinsic(&initial, &SyntheticWorld::new(1).t_cam_lidar);
-    let mut d = scene.spawn(
-        "calibrator-daemon",
+    let mut d = scene.daemon(
         "toml.log",
-        &[
-            "--initial-extrinsic",
-            initial.to_str().expect("utf-8"),
-            "--config",
-            toml.to_str().expect("utf-8"),
-            "--state",
-            state.to_str().expect("utf-8"),
-        ],
+        &initial,
+        &["--config", toml.to_str().expect("utf-8")],
     );
     assert_eq!(d.wait(Duration::from_secs(20)), Some(1));
     let log = d.log_text();

@@ -47,6 +47,33 @@ impl Scene {
             log: log_path,
         }
     }
+
+    /// `calibrator-daemon` starting from `initial` (a JSON file or a KITTI drive), its state in
+    /// `<dir>/daemon.state`, its latency report in `<dir>/latency.json`, stderr in `<dir>/<log>`.
+    pub fn daemon(&self, log: &str, initial: &Path, extra: &[&str]) -> Proc {
+        let state = self.path("daemon.state");
+        let latency = self.path("latency.json");
+        let mut args = vec![
+            "--initial-extrinsic",
+            initial.to_str().expect("utf-8 path"),
+            "--state",
+            state.to_str().expect("utf-8 path"),
+            "--latency-report",
+            latency.to_str().expect("utf-8 path"),
+        ];
+        args.extend_from_slice(extra);
+        self.spawn("calibrator-daemon", log, &args)
+    }
+
+    /// `extrinsics-listen --jsonl <dir>/<name>.jsonl`, stderr in `<dir>/<name>.log`; the process and
+    /// the path of its JSON lines.
+    pub fn listener(&self, name: &str, extra: &[&str]) -> (Proc, PathBuf) {
+        let jsonl = self.path(&format!("{name}.jsonl"));
+        let mut args = vec!["--jsonl", jsonl.to_str().expect("utf-8 path")];
+        args.extend_from_slice(extra);
+        let p = self.spawn("extrinsics-listen", &format!("{name}.log"), &args);
+        (p, jsonl)
+    }
 }
 
 /// A running child; killed on drop.

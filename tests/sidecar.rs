@@ -67,31 +67,9 @@ fn kitti_replay_through_the_sidecar_gives_the_offline_estimates() {
     let total = offline.len();
 
     let latency = scene.path("latency.json");
-    let jsonl = scene.path("extrinsics.jsonl");
-    let state = scene.path("daemon.state");
-    let mut daemon = scene.spawn(
-        "calibrator-daemon",
-        "daemon.log",
-        &[
-            "--initial-extrinsic",
-            &drive_s,
-            "--reset",
-            "--state",
-            state.to_str().expect("utf-8"),
-            "--latency-report",
-            latency.to_str().expect("utf-8"),
-        ],
-    );
-    let mut listener = scene.spawn(
-        "extrinsics-listen",
-        "listener.log",
-        &[
-            "--jsonl",
-            jsonl.to_str().expect("utf-8"),
-            "--until-frame",
-            &(total - 1).to_string(),
-        ],
-    );
+    let mut daemon = scene.daemon("daemon.log", &drive, &["--reset"]);
+    let (mut listener, jsonl) =
+        scene.listener("extrinsics", &["--until-frame", &(total - 1).to_string()]);
     // 5 Hz: slow enough that the 2-core machine drops no frame, so every estimate can be compared.
     let mut replay = scene.spawn(
         "kitti-replay",
@@ -225,30 +203,9 @@ fn the_synthetic_demo_converges_through_three_processes() {
     assert!(v < 0.3, "mean error at the end {v}° (from 1°):\n{text}");
 }
 
-fn start_daemon(
-    scene: &Scene,
-    initial: &std::path::Path,
-    state: &std::path::Path,
-    extra: &[&str],
-) -> calib_system_tests::procs::Proc {
-    let mut args = vec![
-        "--initial-extrinsic",
-        initial.to_str().expect("utf-8"),
-        "--state",
-        state.to_str().expect("utf-8"),
-    ];
-    args.extend_from_slice(extra);
-    scene.spawn("calibrator-daemon", "daemon.log", &args)
-}
-
 /// The first extrinsics message a fresh listener receives.
 fn first_message(scene: &Scene, name: &str) -> serde_json::Value {
-    let jsonl = scene.path(&format!("{name}.jsonl"));
-    let mut l = scene.spawn(
-        "extrinsics-listen",
-        &format!("{name}.log"),
-        &["--count", "1", "--jsonl", jsonl.to_str().expect("utf-8")],
-    );
+    let (mut l, jsonl) = scene.listener(name, &["--count", "1"]);
     assert_eq!(l.wait(Duration::from_secs(20)), Some(0));
     json_lines(&jsonl).into_iter().next().expect("one message")
 }
@@ -259,7 +216,7 @@ fn a_late_joining_listener_gets_the_current_extrinsic_at_once() {
     let t = SyntheticWorld::new(2).t_cam_lidar;
     let initial = scene.path("initial.json");
     write_extrinsic(&initial, &t);
-    let mut daemon = start_daemon(&scene, &initial, &scene.path("s.state"), &["--reset"]);
+    let mut daemon = scene.daemon("daemon.log", &initial, &["--reset"]);
     // No producer at all: the daemon has published its starting extrinsic once, long before.
     std::thread::sleep(Duration::from_millis(1500));
     let t0 = std::time::Instant::now();
@@ -296,7 +253,7 @@ fn the_daemon_resumes_from_its_persisted_state_and_survives_a_corrupt_one() {
     )
     .expect("state");
 
-    let mut daemon = start_daemon(&scene, &initial, &state, &[]);
+    let mut daemon = scene.daemon("daemon.log", &initial, &[]);
     let m = first_message(&scene, "resume");
     let saved = calib_core::geometry::pose_to_row_major(&t_saved);
     assert!(
@@ -308,7 +265,7 @@ fn the_daemon_resumes_from_its_persisted_state_and_survives_a_corrupt_one() {
     // A torn state file: fall back to --initial-extrinsic, warn, keep running.
     let bytes = std::fs::read(&state).expect("state bytes");
     std::fs::write(&state, &bytes[..bytes.len() / 2]).expect("truncate");
-    let mut daemon = start_daemon(&scene, &initial, &state, &[]);
+    let mut daemon = scene.daemon("daemon.log", &initial, &[]);
     let m = first_message(&scene, "corrupt");
     let init = calib_core::geometry::pose_to_row_major(&t_initial);
     assert!(
@@ -334,7 +291,7 @@ fn the_daemon_resumes_from_its_persisted_state_and_survives_a_corrupt_one() {
         },
     )
     .expect("state");
-    let mut daemon = start_daemon(&scene, &initial, &state, &["--reset"]);
+    let mut daemon = scene.daemon("daemon.log", &initial, &["--reset"]);
     let m = first_message(&scene, "reset");
     assert!(difference(&matrix(&m), &init).0 < 1e-9, "{m}");
     daemon.interrupt();
