@@ -240,22 +240,19 @@ fn the_daemon_resumes_from_its_persisted_state_and_survives_a_corrupt_one() {
     write_extrinsic(&initial, &t_initial);
     let t_saved =
         delta_pose(&Delta::new(0.0, 0.5f64.to_radians(), 0.0, 0.01, 0.0, 0.0)) * t_initial;
+    let saved = calib_core::geometry::pose_to_row_major(&t_saved);
     let state = scene.path("daemon.state");
-    write_state(
-        &state,
-        &PersistedState {
-            t_cam_lidar: calib_core::geometry::pose_to_row_major(&t_saved),
-            confidence: 0.9,
-            lidar_sequence: 7,
-            accepted_updates: 2,
-            prefix: scene.prefix.clone(),
-        },
-    )
-    .expect("state");
+    let persisted = PersistedState {
+        t_cam_lidar: saved,
+        confidence: 0.9,
+        lidar_sequence: 7,
+        accepted_updates: 2,
+        prefix: scene.prefix.clone(),
+    };
+    write_state(&state, &persisted).expect("state");
 
     let mut daemon = scene.daemon("daemon.log", &initial, &[]);
     let m = first_message(&scene, "resume");
-    let saved = calib_core::geometry::pose_to_row_major(&t_saved);
     assert!(
         difference(&matrix(&m), &saved).0 < 1e-9,
         "resumed from the state file: {m}"
@@ -280,17 +277,7 @@ fn the_daemon_resumes_from_its_persisted_state_and_survives_a_corrupt_one() {
     );
 
     // --reset ignores a good state file.
-    write_state(
-        &state,
-        &PersistedState {
-            t_cam_lidar: saved,
-            confidence: 0.9,
-            lidar_sequence: 7,
-            accepted_updates: 2,
-            prefix: scene.prefix.clone(),
-        },
-    )
-    .expect("state");
+    write_state(&state, &persisted).expect("state");
     let mut daemon = scene.daemon("daemon.log", &initial, &["--reset"]);
     let m = first_message(&scene, "reset");
     assert!(difference(&matrix(&m), &init).0 < 1e-9, "{m}");
