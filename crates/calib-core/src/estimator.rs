@@ -46,8 +46,14 @@ pub struct EstimatorConfig {
     pub calibrated_fc: f64,
     /// A new extrinsic needs at least this F_c to be accepted.
     pub accept_fc: f64,
-    /// …and, in every window frame, a score gain of at least this many standard errors.
+    /// …and a score gain of at least this many standard errors over the window's frames together…
     pub gate_z: f64,
+    /// …and of at least this many in every frame of the window on its own.
+    pub gate_z_frame: f64,
+    /// A translation change must beat the same rotation with the old translation by this many
+    /// standard errors in every frame (besides `gate_z` pooled): image lines barely see translation,
+    /// and with the rotation's per-frame margin it walks centimetres when nothing moved.
+    pub gate_z_translation: f64,
     /// Points kept per window frame (evenly thinned beyond).
     pub max_points_per_frame: usize,
     /// Fewer line points than this in view, or fewer image segments: the frame is featureless.
@@ -76,8 +82,8 @@ impl Default for EstimatorConfig {
             alpha: 0.65,
             coarse_steps: Steps::deg_m(0.4, 0.0),
             coarse_min_steps: Steps::deg_m(0.1, 0.0),
-            coarse_grid_step_deg: 0.4,
-            coarse_grid_half: 3,
+            coarse_grid_step_deg: 0.5,
+            coarse_grid_half: 2,
             fine_steps: Steps::deg_m(0.1, 0.02),
             fine_min_steps: Steps::deg_m(0.025, 0.005),
             max_moves: 60,
@@ -88,7 +94,9 @@ impl Default for EstimatorConfig {
             detection_steps: Steps::deg_m(0.2, 0.0),
             calibrated_fc: 0.9,
             accept_fc: 0.8,
-            gate_z: 10.0,
+            gate_z: 8.0,
+            gate_z_frame: 1.0,
+            gate_z_translation: 10.0,
             max_points_per_frame: 2000,
             min_points: 40,
             min_segments: 10,
@@ -122,6 +130,8 @@ impl EstimatorConfig {
             "window" => self.window = v as usize,
             "local_map_scans" => self.local_map_scans = v as usize,
             "gate_z" => self.gate_z = v,
+            "gate_z_frame" => self.gate_z_frame = v,
+            "gate_z_translation" => self.gate_z_translation = v,
             "accept_fc" => self.accept_fc = v,
             "calibrated_fc" => self.calibrated_fc = v,
             "coarse_tau_px" => self.image.coarse_tau_px = v as f32,
@@ -130,12 +140,15 @@ impl EstimatorConfig {
             "coarse_contrast_radius_px" => self.image.coarse_contrast_radius_px = v as usize,
             "min_segment_px" => self.image.min_segment_px = v,
             "lsd_scale" => self.image.lsd_scale = v,
+            "equalize" => self.image.equalize = v != 0.0,
+            "orientation_overlap_deg" => self.image.orientation_overlap_deg = v as f32,
             "grey_radius_px" => self.grey_radius_px = v as f32,
             "grey_enter_fine" => self.grey_enter_fine = v as f32,
             "grey_stay_fine" => self.grey_stay_fine = v as f32,
             "max_points_per_frame" => self.max_points_per_frame = v as usize,
             "max_moves" => self.max_moves = v as usize,
             "max_evaluations" => self.max_evaluations = v as usize,
+            "max_update_deg" => self.max_update_deg = v,
             // The start step, with the smallest step a quarter of it.
             "fine_trans_step_m" => {
                 (self.fine_steps.trans, self.fine_min_steps.trans) = (v, v / 4.0)
@@ -148,10 +161,13 @@ impl EstimatorConfig {
                 (self.coarse_steps.rot, self.coarse_min_steps.rot) =
                     (v.to_radians(), v.to_radians() / 4.0)
             }
+            "coarse_grid_half" => self.coarse_grid_half = v as i32,
+            "coarse_grid_step_deg" => self.coarse_grid_step_deg = v,
             "min_jump_m" => self.lidar.min_jump_m = v as f32,
             "full_weight_jump_m" => self.lidar.full_weight_jump_m = v as f32,
             "max_range_m" => self.lidar.max_range_m = v as f32,
             "min_vertical_span_deg" => self.lidar.min_vertical_span_deg = v as f32,
+            "max_line_width_px" => self.lidar.max_line_width_px = v as f32,
             _ => return Err(UnknownKey(key.to_string())),
         }
         Ok(())
@@ -386,15 +402,18 @@ impl Estimator {
         let &i = self.order.last()?;
         let f = &self.frames[i];
         let p = Projection::new(&self.k, t);
-        let map = f.map(stage);
-        let mean = |c: &PointsSoA| {
+        let maps = f.maps(stage);
+        let mean = |c: &PointsSoA, map| {
             if c.is_empty() {
                 0.0
             } else {
                 crate::score::sum_cloud(map, c, &p) / c.len() as f32
             }
         };
-        Some((mean(&f.horizontal), mean(&f.vertical)))
+        Some((
+            mean(&f.horizontal, &maps[crate::image_features::HORIZONTAL]),
+            mean(&f.vertical, &maps[crate::image_features::VERTICAL]),
+        ))
     }
 
     /// Squared distance (px²) of every pixel of the last image to its nearest kept line.
@@ -438,9 +457,9 @@ impl Estimator {
             local,
             ..
         } = self;
-        let WindowFrame { coarse, fine, .. } = &mut frames[spare];
+        let maps = &mut frames[spare].maps;
         let (img_res, (lidar, local_map)) = rayon::join(
-            || imf.process(image, row_start, coarse, fine),
+            || imf.process(image, row_start, maps),
             || local.ingest(scan, stamp_s, &k, &accepted),
         );
         let image = img_res.map_err(UpdateError::Image)?;
@@ -454,9 +473,8 @@ impl Estimator {
     /// The image stage alone (for per-stage timing); pair it with [`Estimator::prepare_lidar`].
     pub fn prepare_image(&mut self, image: &ImageView<'_>) -> Result<ImageStats, UpdateError> {
         let spare = self.spare;
-        let WindowFrame { coarse, fine, .. } = &mut self.frames[spare];
         self.image
-            .process(image, self.row_start, coarse, fine)
+            .process(image, self.row_start, &mut self.frames[spare].maps)
             .map_err(UpdateError::Image)
     }
 
@@ -638,30 +656,46 @@ impl Estimator {
 
         let mut published: Neighbourhood = before;
         if outcome.moves > 0 {
-            // Better in every frame of the window, each by more than `gate_z` standard errors of its own
-            // per-point differences: clutter that one frame happens to prefer does not pass.
-            let z = self.cfg.gate_z;
+            // Better in every frame of the window, each by more than `gate_z_frame` standard errors of
+            // its own per-point differences (clutter that one frame happens to prefer does not pass),
+            // and by more than `gate_z` standard errors over the window's frames together (the frames
+            // are independent evidence; asking each one alone for the whole margin rejects a right
+            // correction that every frame supports).
+            let (z, z_frame, z_trans) = (
+                self.cfg.gate_z,
+                self.cfg.gate_z_frame,
+                self.cfg.gate_z_translation,
+            );
             let full = window.len() >= self.cfg.window.max(1);
-            let beats = |a: &Pose, b: &Pose| {
+            let beats_by = |a: &Pose, b: &Pose, z_frame: f64| {
                 let (pa, pb) = (Projection::new(&k, a), Projection::new(&k, b));
-                full && window.iter().all(|f| {
+                let (mut total, mut var) = (0.0, 0.0);
+                let each = window.iter().all(|f| {
                     let (gain, se) = f.paired_gain(&pa, &pb, stage, alpha);
-                    gain > z * se && gain > 0.0
-                })
+                    total += gain;
+                    var += se * se;
+                    gain > z_frame * se && gain > 0.0
+                });
+                full && each && total > z * var.sqrt()
             };
             // The translation part must earn its place on its own: against the same rotation with the
-            // old translation. Translation is weakly observable from image lines, and without this a
-            // rotation correction carries a translation walk along with it.
+            // old translation, which itself must beat the old extrinsic. Translation is weakly
+            // observable from image lines; without the first test a rotation correction carries a
+            // translation walk along with it, and without the second a rotation the data does not
+            // support is "repaired" by a translation along the degenerate direction (pitch against
+            // vertical translation), walking centimetres when nothing moved.
             let d = pose_delta(&(outcome.pose * self.accepted.inverse()));
             let rotation_only =
                 perturb(&self.accepted, &Delta::new(d[0], d[1], d[2], 0.0, 0.0, 0.0));
-            let candidate =
-                if d.fixed_rows::<3>(3).norm() > 0.0 && !beats(&outcome.pose, &rotation_only) {
-                    rotation_only
-                } else {
-                    outcome.pose
-                };
-            if beats(&candidate, &self.accepted) {
+            let rotation_moves = d.fixed_rows::<3>(0).norm() > 0.0;
+            let translation_earned = beats_by(&outcome.pose, &rotation_only, z_trans)
+                && (!rotation_moves || beats_by(&rotation_only, &self.accepted, z_frame));
+            let candidate = if d.fixed_rows::<3>(3).norm() > 0.0 && !translation_earned {
+                rotation_only
+            } else {
+                outcome.pose
+            };
+            if beats_by(&candidate, &self.accepted, z_frame) {
                 let after = self.searcher.neighbourhood(
                     window,
                     &k,

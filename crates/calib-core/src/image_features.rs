@@ -96,19 +96,25 @@ pub struct ImageConfig {
     /// Histogram-equalise the grayscale before LSD, so that edges in shadow (tree trunks, cars under
     /// trees) reach LSD's gradient threshold (the public code equalises twice per channel).
     pub equalize: bool,
+    /// Oriented maps: horizontal LiDAR line points score against image segments within 45° + this of
+    /// horizontal, vertical ones against segments within 45° + this of vertical. A horizontal edge
+    /// slid sideways along clutter says nothing true about yaw, yet without the split it pulls yaw
+    /// towards wherever vertical clutter is. 45 gives every segment to both (no split).
+    pub orientation_overlap_deg: f32,
 }
 
 impl Default for ImageConfig {
     fn default() -> Self {
         ImageConfig {
-            lsd_scale: 0.6,
+            lsd_scale: 0.8,
             min_segment_px: 8.0,
             coarse_tau_px: 12.0,
             fine_sigma_px: 2.5,
             border_px: 4,
             fine_contrast_radius_px: 12,
-            coarse_contrast_radius_px: 0,
+            coarse_contrast_radius_px: 24,
             equalize: true,
+            orientation_overlap_deg: 15.0,
         }
     }
 }
@@ -152,6 +158,28 @@ impl ScoreMap {
     }
 }
 
+/// Which LiDAR cloud a map serves.
+pub const HORIZONTAL: usize = 0;
+pub const VERTICAL: usize = 1;
+
+/// The score maps of one image: per stage, one map for horizontal line points (from the near-horizontal
+/// segments) and one for vertical ones, indexed by [`HORIZONTAL`] and [`VERTICAL`].
+#[derive(Clone, Debug)]
+pub struct ScoreMaps {
+    pub coarse: [ScoreMap; 2],
+    pub fine: [ScoreMap; 2],
+}
+
+impl ScoreMaps {
+    pub fn new(width: usize, height: usize) -> Self {
+        let m = || [ScoreMap::new(width, height), ScoreMap::new(width, height)];
+        ScoreMaps {
+            coarse: m(),
+            fine: m(),
+        }
+    }
+}
+
 /// Statistics of one processed image.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct ImageStats {
@@ -167,7 +195,10 @@ pub struct ImageFeatures {
     width: usize,
     height: usize,
     gray: Vec<u8>,
-    lines: Vec<u8>,
+    /// Line images and their squared distance transforms, per orientation class.
+    lines: [Vec<u8>; 2],
+    dist2_of: [Vec<f32>; 2],
+    /// Distance to the nearest line of either class.
     dist2: Vec<f32>,
     col_buf: Vec<f32>,
     env_v: Vec<usize>,
@@ -177,7 +208,7 @@ pub struct ImageFeatures {
     fine_lut: Vec<f32>,
     segments: Vec<[f32; 4]>,
     lsd_offset: f64,
-    integral: Vec<f64>,
+    box_tmp: Vec<f32>,
 }
 
 /// lsdetect subsamples by truncation (small pixel `x` reads original pixel `floor(x / scale)`) and
@@ -212,7 +243,8 @@ impl ImageFeatures {
             width: w,
             height: h,
             gray: vec![0; w * h],
-            lines: vec![0; w * h],
+            lines: [vec![0; w * h], vec![0; w * h]],
+            dist2_of: [vec![0.0; w * h], vec![0.0; w * h]],
             dist2: vec![0.0; w * h],
             col_buf: vec![0.0; n],
             env_v: vec![0; n],
@@ -222,7 +254,7 @@ impl ImageFeatures {
             fine_lut,
             segments: Vec::with_capacity(4096),
             lsd_offset: lsd_subsample_offset(cfg_scale),
-            integral: vec![0.0; (w + 1) * (h + 1)],
+            box_tmp: vec![0.0; w * h],
         }
     }
 
@@ -278,8 +310,7 @@ impl ImageFeatures {
         &mut self,
         image: &ImageView<'_>,
         row_start: usize,
-        coarse: &mut ScoreMap,
-        fine: &mut ScoreMap,
+        maps: &mut ScoreMaps,
     ) -> Result<ImageStats, ImageError> {
         self.check(image)?;
         let row_start = row_start.min(self.height.saturating_sub(16));
@@ -315,57 +346,52 @@ impl ImageFeatures {
                 (s.y2 - self.lsd_offset) as f32,
             ]);
         }
-        let line_pixels = self.render_lines();
-        self.distance_transform();
-        for (i, &d2) in self.dist2.iter().enumerate() {
-            let k = d2 as usize;
-            let (c, f) = if k < self.coarse_lut.len() {
-                (self.coarse_lut[k], self.fine_lut[k])
-            } else {
-                (0.0, 0.0)
-            };
-            coarse.data[i] = c;
-            fine.data[i] = f;
+        let line_pixels = self.render_lines(row_start);
+        let top = row_start * w;
+        for class in [HORIZONTAL, VERTICAL] {
+            self.distance_transform(class, row_start);
+            let (coarse, fine) = (&mut maps.coarse[class], &mut maps.fine[class]);
+            coarse.data[..top].fill(0.0);
+            fine.data[..top].fill(0.0);
+            let cells = coarse.data[top..]
+                .iter_mut()
+                .zip(fine.data[top..].iter_mut())
+                .zip(&self.dist2_of[class][top..]);
+            for ((c, f), &d2) in cells {
+                let k = d2 as usize;
+                (*c, *f) = if k < self.coarse_lut.len() {
+                    (self.coarse_lut[k], self.fine_lut[k])
+                } else {
+                    (0.0, 0.0)
+                };
+            }
+            let (rc, rf) = (
+                self.cfg.coarse_contrast_radius_px,
+                self.cfg.fine_contrast_radius_px,
+            );
+            let rows = self.height - row_start;
+            for (map, r) in [(&mut coarse.data, rc), (&mut fine.data, rf)] {
+                subtract_local_mean(
+                    &mut self.box_tmp,
+                    &mut self.col_buf,
+                    &mut self.env_out,
+                    w,
+                    rows,
+                    &mut map[top..],
+                    r,
+                );
+            }
         }
-        let (rc, rf) = (
-            self.cfg.coarse_contrast_radius_px,
-            self.cfg.fine_contrast_radius_px,
-        );
-        self.subtract_local_mean(&mut coarse.data, rc);
-        self.subtract_local_mean(&mut fine.data, rf);
+        self.dist2[..top].fill(1e20);
+        let [dh, dv] = &self.dist2_of;
+        for ((o, &a), &b) in self.dist2[top..].iter_mut().zip(&dh[top..]).zip(&dv[top..]) {
+            *o = a.min(b);
+        }
         Ok(ImageStats {
             segments_detected: found.len(),
             segments_kept: self.segments.len(),
             line_pixels,
         })
-    }
-
-    /// `map ← max(0, map − box_mean_r(map))`, by an integral image (exact box means, O(pixels)).
-    fn subtract_local_mean(&mut self, map: &mut [f32], r: usize) {
-        if r == 0 {
-            return;
-        }
-        let (w, h) = (self.width, self.height);
-        let ii = &mut self.integral;
-        let stride = w + 1;
-        for y in 0..h {
-            let mut row = 0.0f64;
-            for x in 0..w {
-                row += map[y * w + x] as f64;
-                ii[(y + 1) * stride + x + 1] = ii[y * stride + x + 1] + row;
-            }
-        }
-        for y in 0..h {
-            let (y0, y1) = (y.saturating_sub(r), (y + r + 1).min(h));
-            for x in 0..w {
-                let (x0, x1) = (x.saturating_sub(r), (x + r + 1).min(w));
-                let sum = ii[y1 * stride + x1] - ii[y0 * stride + x1] - ii[y1 * stride + x0]
-                    + ii[y0 * stride + x0];
-                let mean = sum / ((y1 - y0) * (x1 - x0)) as f64;
-                let v = &mut map[y * w + x];
-                *v = (*v - mean as f32).max(0.0);
-            }
-        }
     }
 
     fn fill_gray(&mut self, image: &ImageView<'_>) {
@@ -386,23 +412,40 @@ impl ImageFeatures {
         }
     }
 
-    /// Rasterise the kept segments, one sample per half pixel along each.
-    fn render_lines(&mut self) -> usize {
-        self.lines.fill(0);
+    /// Rasterise the kept segments, one sample per half pixel along each, into the line image of each
+    /// orientation class the segment belongs to. Returns the line pixels of both together.
+    fn render_lines(&mut self, row_start: usize) -> usize {
+        let top = row_start * self.width;
+        for l in &mut self.lines {
+            l[top..].fill(0);
+        }
         let (w, h) = (self.width as i64, self.height as i64);
+        let y_min = row_start as i64;
+        // |sin| of the segment's angle to the horizontal: at most `h_max` for the horizontal class,
+        // at least `v_min` for the vertical one.
+        let overlap = self.cfg.orientation_overlap_deg.clamp(0.0, 45.0);
+        let h_max = (45.0 + overlap).to_radians().sin();
+        let v_min = (45.0 - overlap).to_radians().sin();
         let mut count = 0;
         for s in &self.segments {
             let (dx, dy) = (s[2] - s[0], s[3] - s[1]);
-            let n = ((dx * dx + dy * dy).sqrt() * 2.0).ceil() as usize + 1;
+            let len = (dx * dx + dy * dy).sqrt();
+            let sin = if len > 0.0 { dy.abs() / len } else { 0.0 };
+            let classes = [sin <= h_max + 1e-6, sin >= v_min - 1e-6];
+            let n = (len * 2.0).ceil() as usize + 1;
             for i in 0..=n {
                 let t = i as f32 / n as f32;
                 let x = (s[0] + t * dx).round() as i64;
                 let y = (s[1] + t * dy).round() as i64;
-                if x >= 0 && y >= 0 && x < w && y < h {
-                    let p = &mut self.lines[(y * w + x) as usize];
-                    if *p == 0 {
-                        *p = 1;
+                if x >= 0 && y >= y_min && x < w && y < h {
+                    let idx = (y * w + x) as usize;
+                    if self.lines[0][idx] == 0 && self.lines[1][idx] == 0 {
                         count += 1;
+                    }
+                    for (class, on) in classes.iter().enumerate() {
+                        if *on {
+                            self.lines[class][idx] = 1;
+                        }
                     }
                 }
             }
@@ -412,13 +455,15 @@ impl ImageFeatures {
 
     /// Exact squared Euclidean distance to the nearest line pixel (Felzenszwalb & Huttenlocher's
     /// lower envelope of parabolas, once along columns and once along rows).
-    fn distance_transform(&mut self) {
-        let (w, h) = (self.width, self.height);
+    fn distance_transform(&mut self, class: usize, row_start: usize) {
+        let w = self.width;
+        let h = self.height - row_start;
+        let top = row_start * w;
         let inf = 1e20f32;
         // Vertical pass. For a binary image Felzenszwalb–Huttenlocher's first 1-D pass is the squared
         // distance to the nearest line pixel of the same column: two row-major sweeps give it exactly,
         // without walking the image column by column (strided, cache-hostile).
-        let (lines, d) = (&self.lines, &mut self.dist2);
+        let (lines, d) = (&self.lines[class][top..], &mut self.dist2_of[class][top..]);
         for x in 0..w {
             d[x] = if lines[x] != 0 { 0.0 } else { inf };
         }
@@ -437,19 +482,81 @@ impl ImageFeatures {
                 *o = o.min(b + 1.0);
             }
         }
-        for v in d.iter_mut() {
+        for v in d[..h * w].iter_mut() {
             *v = if *v >= 1e19 { inf } else { *v * *v };
         }
         // Horizontal pass: the exact 1-D transform of each row.
         for y in 0..h {
-            self.col_buf[..w].copy_from_slice(&self.dist2[y * w..(y + 1) * w]);
+            let row = &mut d[y * w..(y + 1) * w];
+            self.col_buf[..w].copy_from_slice(row);
             edt_1d(
                 &self.col_buf[..w],
                 &mut self.env_out[..w],
                 &mut self.env_v,
                 &mut self.env_z,
             );
-            self.dist2[y * w..(y + 1) * w].copy_from_slice(&self.env_out[..w]);
+            row.copy_from_slice(&self.env_out[..w]);
+        }
+    }
+}
+
+/// `map ← max(0, map − box_mean_r(map))` over a `w × h` map, the box clipped at the borders: a
+/// running sum along each row into `tmp`, then one down the columns, kept in `col` (exact box means
+/// up to f32 rounding, O(pixels), row-major and vectorisable). `inv_w` is scratch of `w`.
+fn subtract_local_mean(
+    tmp: &mut [f32],
+    col: &mut [f32],
+    inv_w: &mut [f32],
+    w: usize,
+    h: usize,
+    map: &mut [f32],
+    r: usize,
+) {
+    if r == 0 || w == 0 || h == 0 {
+        return;
+    }
+    for y in 0..h {
+        let row = &map[y * w..(y + 1) * w];
+        let out = &mut tmp[y * w..(y + 1) * w];
+        let mut acc: f32 = row[..r.min(w)].iter().sum();
+        for x in 0..w {
+            if x + r < w {
+                acc += row[x + r];
+            }
+            if x > r {
+                acc -= row[x - r - 1];
+            }
+            out[x] = acc;
+        }
+    }
+    let (col, inv_w) = (&mut col[..w], &mut inv_w[..w]);
+    for (x, v) in inv_w.iter_mut().enumerate() {
+        *v = 1.0 / ((x + r + 1).min(w) - x.saturating_sub(r)) as f32;
+    }
+    col.fill(0.0);
+    for y in 0..r.min(h) {
+        for (c, &t) in col.iter_mut().zip(&tmp[y * w..(y + 1) * w]) {
+            *c += t;
+        }
+    }
+    for y in 0..h {
+        if y + r < h {
+            for (c, &t) in col.iter_mut().zip(&tmp[(y + r) * w..(y + r + 1) * w]) {
+                *c += t;
+            }
+        }
+        if y > r {
+            for (c, &t) in col.iter_mut().zip(&tmp[(y - r - 1) * w..(y - r) * w]) {
+                *c -= t;
+            }
+        }
+        let inv_h = 1.0 / ((y + r + 1).min(h) - y.saturating_sub(r)) as f32;
+        let cells = map[y * w..(y + 1) * w]
+            .iter_mut()
+            .zip(col.iter())
+            .zip(inv_w.iter());
+        for ((v, &c), &iw) in cells {
+            *v = (*v - c * iw * inv_h).max(0.0);
         }
     }
 }
@@ -562,12 +669,58 @@ mod tests {
                 .wrapping_mul(6364136223846793005)
                 .wrapping_add(1442695040888963407);
             let i = (seed >> 33) as usize % (w * h);
-            f.lines[i] = 1;
+            f.lines[0][i] = 1;
         }
-        f.distance_transform();
-        let want = brute(&f.lines, w, h);
-        for (i, (got, want)) in f.dist2.iter().zip(&want).enumerate() {
+        f.distance_transform(0, 0);
+        let want = brute(&f.lines[0], w, h);
+        for (i, (got, want)) in f.dist2_of[0].iter().zip(&want).enumerate() {
             assert!((got - want).abs() < 1e-3, "pixel {i}: {got} vs {want}");
+        }
+    }
+
+    #[test]
+    fn edt_below_a_start_row_is_exact() {
+        let (w, h, start) = (31, 29, 9);
+        let mut f = ImageFeatures::new(w as u32, h as u32, ImageConfig::default());
+        // Stale lines above the start row (an earlier frame's) must not count.
+        f.lines[0][2 * w + 5] = 1;
+        for i in [start * w + 3, 14 * w + 20, 28 * w + 30, 17 * w] {
+            f.lines[0][i] = 1;
+        }
+        let mut only_below = f.lines[0].clone();
+        only_below[..start * w].fill(0);
+        f.distance_transform(0, start);
+        let want = brute(&only_below, w, h);
+        let below = f.dist2_of[0][start * w..].iter().zip(&want[start * w..]);
+        for (i, (got, want)) in below.enumerate() {
+            assert!(
+                (got - want).abs() < 1e-3,
+                "pixel {i} below the start: {got} vs {want}"
+            );
+        }
+    }
+
+    #[test]
+    fn local_mean_subtraction_matches_a_brute_force_box() {
+        let (w, h, r) = (23, 17, 4);
+        let map: Vec<f32> = (0..w * h)
+            .map(|i| ((i * 7919) % 101) as f32 / 100.0)
+            .collect();
+        let mut got = map.clone();
+        let (mut tmp, mut col, mut inv) = (vec![0.0; w * h], vec![0.0; w], vec![0.0; w]);
+        subtract_local_mean(&mut tmp, &mut col, &mut inv, w, h, &mut got, r);
+        for y in 0..h {
+            for x in 0..w {
+                let (y0, y1) = (y.saturating_sub(r), (y + r + 1).min(h));
+                let (x0, x1) = (x.saturating_sub(r), (x + r + 1).min(w));
+                let sum: f32 = (y0..y1)
+                    .flat_map(|yy| (x0..x1).map(move |xx| (yy, xx)))
+                    .map(|(yy, xx)| map[yy * w + xx])
+                    .sum();
+                let mean = sum / ((y1 - y0) * (x1 - x0)) as f32;
+                let want = (map[y * w + x] - mean).max(0.0);
+                assert!((got[y * w + x] - want).abs() < 1e-5, "({x}, {y})");
+            }
         }
     }
 
@@ -582,8 +735,7 @@ mod tests {
             }
         }
         let mut f = ImageFeatures::new(w, h, ImageConfig::default());
-        let mut c = ScoreMap::new(w as usize, h as usize);
-        let mut fi = ScoreMap::new(w as usize, h as usize);
+        let mut maps = ScoreMaps::new(w as usize, h as usize);
         let view = ImageView {
             width: w,
             height: h,
@@ -591,21 +743,29 @@ mod tests {
             format: PixelFormat::Gray8,
             data: &img,
         };
-        let stats = f.process(&view, 0, &mut c, &mut fi).expect("valid image");
+        let stats = f.process(&view, 0, &mut maps).expect("valid image");
         assert!(stats.segments_kept >= 4, "{stats:?}");
-        // The edge between x=49 and x=50 sits at x = 49.5.
-        let on = fi.sample(49.5, 60.0);
-        let off = fi.sample(60.0, 60.0);
+        // The vertical edge between x=49 and x=50 sits at x = 49.5: on the vertical class's map, and
+        // not on the horizontal class's (its nearest horizontal side is 30 px away).
+        let (fh, fv) = (&maps.fine[HORIZONTAL], &maps.fine[VERTICAL]);
+        let on = fv.sample(49.5, 60.0);
+        let off = fv.sample(60.0, 60.0);
         assert!(on > 0.7, "on-edge fine score {on}");
         assert!(off < 0.01, "off-edge fine score {off}");
+        assert!(
+            fh.sample(49.5, 60.0) < 0.01,
+            "a vertical edge on the horizontal map"
+        );
+        // The top side (y = 29.5) is on the horizontal map only.
+        assert!(fh.sample(100.0, 29.5) > 0.7 && fv.sample(100.0, 29.5) < 0.01);
+        let c = &maps.coarse[VERTICAL];
         assert!(c.sample(60.0, 60.0) > off, "coarse map is wider than fine");
     }
 
     #[test]
     fn rejects_wrong_size_and_short_buffer() {
         let mut f = ImageFeatures::new(10, 10, ImageConfig::default());
-        let mut c = ScoreMap::new(10, 10);
-        let mut fi = ScoreMap::new(10, 10);
+        let mut maps = ScoreMaps::new(10, 10);
         let buf = vec![0u8; 50];
         let v = ImageView {
             width: 10,
@@ -615,7 +775,7 @@ mod tests {
             data: &buf,
         };
         assert!(matches!(
-            f.process(&v, 0, &mut c, &mut fi),
+            f.process(&v, 0, &mut maps),
             Err(ImageError::BadLayout { .. })
         ));
         let v = ImageView {
@@ -626,7 +786,7 @@ mod tests {
             data: &buf,
         };
         assert!(matches!(
-            f.process(&v, 0, &mut c, &mut fi),
+            f.process(&v, 0, &mut maps),
             Err(ImageError::SizeMismatch { .. })
         ));
     }
@@ -654,10 +814,7 @@ mod lsd_position {
                 ..ImageConfig::default()
             };
             let mut f = ImageFeatures::new(w, h, cfg);
-            let (mut c, mut fi) = (
-                ScoreMap::new(w as usize, h as usize),
-                ScoreMap::new(w as usize, h as usize),
-            );
+            let mut maps = ScoreMaps::new(w as usize, h as usize);
             let view = ImageView {
                 width: w,
                 height: h,
@@ -665,7 +822,7 @@ mod lsd_position {
                 format: PixelFormat::Gray8,
                 data: &img,
             };
-            f.process(&view, 0, &mut c, &mut fi).expect("valid image");
+            f.process(&view, 0, &mut maps).expect("valid image");
             let vertical: Vec<f32> = f
                 .segments()
                 .iter()

@@ -67,6 +67,10 @@ pub struct LidarConfig {
     /// `max_horizontal_rings` rings (a line, not a blob).
     pub min_vertical_span_deg: f32,
     pub max_horizontal_rings: usize,
+    /// Filter 2: the spread of a cluster's projection across its own main direction (pixels, the
+    /// standard deviation): a line is thin, the jumps scattered over a wire-mesh fence or through a
+    /// car's windows form blobs. 0 turns the test off.
+    pub max_line_width_px: f32,
     /// Candidates must project at least this far inside the image (pixels, may be negative to keep
     /// points just outside).
     pub image_margin_px: f32,
@@ -94,6 +98,7 @@ impl Default for LidarConfig {
             full_weight_jump_m: 0.0,
             min_vertical_span_deg: 1.3,
             max_horizontal_rings: 2,
+            max_line_width_px: 3.0,
             image_margin_px: -40.0,
         }
     }
@@ -817,20 +822,31 @@ impl LidarFeatures {
                 if !line_shaped {
                     continue;
                 }
-                let (mut umin, mut umax, mut vmin, mut vmax) =
-                    (f32::MAX, f32::MIN, f32::MAX, f32::MIN);
+                // The projection's principal axes: length along the main one (the paper's 8 px)
+                // and width across it.
+                let (mut su, mut sv, mut suu, mut svv, mut suv) = (0f64, 0f64, 0f64, 0f64, 0f64);
                 for &c in &self.members {
                     let p = pts[self.cell[c as usize] as usize];
                     let w = m[8] * p[0] + m[9] * p[1] + m[10] * p[2] + m[11];
-                    let u = (m[0] * p[0] + m[1] * p[1] + m[2] * p[2] + m[3]) / w;
-                    let v = (m[4] * p[0] + m[5] * p[1] + m[6] * p[2] + m[7]) / w;
-                    umin = umin.min(u);
-                    umax = umax.max(u);
-                    vmin = vmin.min(v);
-                    vmax = vmax.max(v);
+                    let u = ((m[0] * p[0] + m[1] * p[1] + m[2] * p[2] + m[3]) / w) as f64;
+                    let v = ((m[4] * p[0] + m[5] * p[1] + m[6] * p[2] + m[7]) / w) as f64;
+                    (su, sv) = (su + u, sv + v);
+                    (suu, svv, suv) = (suu + u * u, svv + v * v, suv + u * v);
                 }
-                let extent = ((umax - umin).powi(2) + (vmax - vmin).powi(2)).sqrt();
-                if extent < self.cfg.min_line_px {
+                let nm = self.members.len() as f64;
+                let (mu, mv) = (su / nm, sv / nm);
+                let (cuu, cvv, cuv) = (suu / nm - mu * mu, svv / nm - mv * mv, suv / nm - mu * mv);
+                let half_trace = 0.5 * (cuu + cvv);
+                let disc = (0.25 * (cuu - cvv).powi(2) + cuv * cuv).sqrt();
+                let (major, minor) = (half_trace + disc, (half_trace - disc).max(0.0));
+                // A uniform spread of standard deviation s covers about sqrt(12)·s.
+                let length = (12.0 * major).sqrt() as f32;
+                if length < self.cfg.min_line_px {
+                    continue;
+                }
+                if self.cfg.max_line_width_px > 0.0
+                    && (minor.sqrt() as f32) > self.cfg.max_line_width_px
+                {
                     continue;
                 }
                 let dst = if side & KIND_H != 0 {

@@ -7,7 +7,7 @@
 //! The window score is the sum over the frames.
 
 use crate::geometry::Projection;
-use crate::image_features::ScoreMap;
+use crate::image_features::{HORIZONTAL, ScoreMap, ScoreMaps, VERTICAL};
 use crate::lidar_features::PointsSoA;
 
 /// Which map a score reads.
@@ -26,11 +26,10 @@ impl Stage {
     }
 }
 
-/// One frame of the window: its two maps and its line points (LiDAR frame of that scan).
+/// One frame of the window: its score maps and its line points (LiDAR frame of that scan).
 #[derive(Clone, Debug)]
 pub struct WindowFrame {
-    pub coarse: ScoreMap,
-    pub fine: ScoreMap,
+    pub maps: ScoreMaps,
     pub horizontal: PointsSoA,
     pub vertical: PointsSoA,
     /// Caller's sequence number of the LiDAR scan.
@@ -40,33 +39,33 @@ pub struct WindowFrame {
 impl WindowFrame {
     pub fn new(width: usize, height: usize, max_points: usize) -> Self {
         WindowFrame {
-            coarse: ScoreMap::new(width, height),
-            fine: ScoreMap::new(width, height),
+            maps: ScoreMaps::new(width, height),
             horizontal: PointsSoA::with_capacity(max_points),
             vertical: PointsSoA::with_capacity(max_points),
             seq: 0,
         }
     }
 
-    pub fn map(&self, stage: Stage) -> &ScoreMap {
+    /// The maps of a stage, `[horizontal, vertical]`.
+    pub fn maps(&self, stage: Stage) -> &[ScoreMap; 2] {
         match stage {
-            Stage::Coarse => &self.coarse,
-            Stage::Fine => &self.fine,
+            Stage::Coarse => &self.maps.coarse,
+            Stage::Fine => &self.maps.fine,
         }
     }
 
     /// `S_f` for one projection.
     #[inline]
     pub fn score(&self, proj: &Projection, stage: Stage, alpha: f32) -> f32 {
-        let map = self.map(stage);
+        let maps = self.maps(stage);
         let (nh, nv) = (self.horizontal.len(), self.vertical.len());
         let mh = if nh > 0 {
-            sum_cloud(map, &self.horizontal, proj) / nh as f32
+            sum_cloud(&maps[HORIZONTAL], &self.horizontal, proj) / nh as f32
         } else {
             0.0
         };
         let mv = if nv > 0 {
-            sum_cloud(map, &self.vertical, proj) / nv as f32
+            sum_cloud(&maps[VERTICAL], &self.vertical, proj) / nv as f32
         } else {
             0.0
         };
@@ -88,7 +87,7 @@ impl WindowFrame {
         stage: Stage,
         alpha: f32,
     ) -> (f64, f64) {
-        let map = self.map(stage);
+        let maps = self.maps(stage);
         let (nh, nv) = (self.horizontal.len(), self.vertical.len());
         let (sh, sv) = (
             self.horizontal.wsum.max(1e-6) as f64,
@@ -101,7 +100,10 @@ impl WindowFrame {
             (false, false) => return (0.0, 0.0),
         };
         let (mut gain, mut var) = (0.0f64, 0.0f64);
-        for (cloud, w) in [(&self.horizontal, wh), (&self.vertical, wv)] {
+        for (cloud, map, w) in [
+            (&self.horizontal, &maps[HORIZONTAL], wh),
+            (&self.vertical, &maps[VERTICAL], wv),
+        ] {
             let (mut s, mut s2) = (0.0f64, 0.0f64);
             let n = cloud.len();
             for i in 0..n {
@@ -208,8 +210,10 @@ mod tests {
         for y in 0..100 {
             for x in 0..100 {
                 let d = (x as f32 - 50.0).abs();
-                f.fine.data[y * 100 + x] = (-d * d / 8.0).exp();
-                f.coarse.data[y * 100 + x] = (-d / 10.0).exp();
+                for c in [HORIZONTAL, VERTICAL] {
+                    f.maps.fine[c].data[y * 100 + x] = (-d * d / 8.0).exp();
+                    f.maps.coarse[c].data[y * 100 + x] = (-d / 10.0).exp();
+                }
             }
         }
         for i in 0..10 {

@@ -1,7 +1,7 @@
 //! Feature stages and the search on the synthetic street, where the truth is exact.
 
 use calib_core::geometry::{Delta, Projection, perturb};
-use calib_core::image_features::{ImageConfig, ImageFeatures, ScoreMap};
+use calib_core::image_features::{ImageConfig, ImageFeatures, ScoreMaps};
 use calib_core::lidar_features::{LidarConfig, LidarFeatures, LineCloud};
 use calib_core::{Estimator, EstimatorConfig, ScanView};
 use calib_datasets::SyntheticWorld;
@@ -56,9 +56,8 @@ fn line_points_land_on_image_lines_for_any_ring_count() {
             "{rings} rings: {stats:?}"
         );
         let mut img = ImageFeatures::new(k.width, k.height, ImageConfig::default());
-        let (mut c, mut fi) = (ScoreMap::new(1242, 375), ScoreMap::new(1242, 375));
-        img.process(&f.image.view(), 0, &mut c, &mut fi)
-            .expect("image");
+        let mut maps = ScoreMaps::new(1242, 375);
+        img.process(&f.image.view(), 0, &mut maps).expect("image");
         let p = Projection::new(&k, &world.t_cam_lidar);
         // Each kind is tested against the error it sees: horizontal lines against pitch (a vertical
         // image shift), vertical lines against yaw (a horizontal one).
