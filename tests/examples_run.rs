@@ -46,6 +46,44 @@ fn score_profile_runs_on_kitti() {
     assert!(text.contains("fine map"), "{text}");
 }
 
+/// On the synthetic street the calibration outscores (nearly) every rotation 0.3°–1.5° off it; on
+/// KITTI, every window is scored and the summary line is printed.
+#[test]
+fn score_margin_finds_the_synthetic_truth_on_top() {
+    let text = run_example("score_margin", &[OsStr::new("synthetic")]);
+    let last = text.lines().last().unwrap_or_default();
+    let shares: Vec<f64> = last
+        .split(" %")
+        .filter_map(|s| s.rsplit(' ').next().and_then(|v| v.parse().ok()))
+        .collect();
+    assert_eq!(shares.len(), 2, "unexpected summary {last:?}");
+    assert!(
+        shares.iter().all(|&s| s < 5.0),
+        "wrong rotations outscore the truth: {last}"
+    );
+    let windows = text
+        .lines()
+        .filter(|l| l.starts_with("window ending"))
+        .count();
+    assert_eq!(windows, 28, "{text}");
+}
+
+#[test]
+fn score_profile_takes_tunables_and_a_step_size() {
+    let drive = kitti_drive();
+    let text = run_example(
+        "score_profile",
+        &[
+            drive.as_os_str(),
+            OsStr::new("2"),
+            OsStr::new("0"),
+            OsStr::new("orientation_overlap_deg=45"),
+            OsStr::new("steps=0.2"),
+        ],
+    );
+    assert!(text.contains("(0.05° steps)"), "{text}");
+}
+
 #[test]
 fn fusion_subscriber_gets_the_current_extrinsic_from_a_running_daemon() {
     let scene = calib_system_tests::procs::Scene::new("fusion");

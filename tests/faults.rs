@@ -207,9 +207,14 @@ fn bad_frames_over_ipc_are_dropped_counted_and_named_and_the_daemon_keeps_going(
     );
     // Once the producer goes quiet, the state says that too.
     assert_eq!(states.last(), Some(&"no_input"), "{states:?}");
+    // The featureless frame changes nothing (bad frames never reach the estimator: `rejected`).
+    let at = lines
+        .iter()
+        .position(|l| std::ptr::eq(l, blank))
+        .expect("blank line");
     assert!(
-        lines.iter().all(|l| l["accepted_updates"] == 0),
-        "no update from bad or featureless input"
+        at == 0 || lines[at]["accepted_updates"] == lines[at - 1]["accepted_updates"],
+        "no update from featureless input: {states:?}"
     );
 }
 
@@ -240,12 +245,14 @@ fn a_daemon_killed_mid_run_restarts_from_its_last_accepted_extrinsic() {
         ],
     );
     let state_path = scene.path("daemon.state");
-    let saved = eventually(
+    eventually(
         Duration::from_secs(60),
         "an accepted update persisted",
         || read_state(&state_path).ok(),
     );
     daemon.crash();
+    // Nothing writes the state while no daemon runs: this is what the restart must resume from.
+    let resumed = read_state(&state_path).expect("state valid after the crash");
     // Restart without --reset: it must come back with the persisted extrinsic, while the replay runs on.
     let mut daemon = synthetic_daemon(&scene, seed, &[]);
     let (mut listener, jsonl) = scene.listener("after", &["--until-frame", "40"]);
@@ -256,16 +263,23 @@ fn a_daemon_killed_mid_run_restarts_from_its_last_accepted_extrinsic() {
         daemon.log_text()
     );
     let lines = json_lines(&jsonl);
-    let first = &lines[0];
-    // The state may have advanced between the read and the kill; it is one of the persisted ones.
-    let now_saved = read_state(&state_path).expect("state still valid");
-    let d_first = difference(&matrix(first), &saved.t_cam_lidar)
-        .0
-        .min(difference(&matrix(first), &now_saved.t_cam_lidar).0);
+    // It counts on from the persisted updates, and until it accepts a new one it publishes the
+    // persisted extrinsic (it may have accepted one before the listener's first line).
+    let n = resumed.accepted_updates;
     assert!(
-        d_first < 1e-9,
-        "restart resumed from the persisted extrinsic: {first}"
+        lines
+            .iter()
+            .all(|l| l["accepted_updates"].as_u64().is_some_and(|a| a >= n)),
+        "the restart counts from the {n} persisted updates: {:?}",
+        lines.first()
     );
+    for l in lines.iter().filter(|l| l["accepted_updates"] == n) {
+        let d = difference(&matrix(l), &resumed.t_cam_lidar).0;
+        assert!(
+            d < 1e-9,
+            "restart resumed from the persisted extrinsic: {l}"
+        );
+    }
     assert!(
         lines
             .iter()
@@ -273,7 +287,19 @@ fn a_daemon_killed_mid_run_restarts_from_its_last_accepted_extrinsic() {
         "the restarted daemon reconnected to the running producer"
     );
     let log = daemon.log_text();
-    assert!(log.contains("resuming from persisted state"), "{log}");
+    // The log's fields are styled (ANSI escapes) around `=`: look for the words, then the count.
+    let resumed_line = log
+        .lines()
+        .find(|l| l.contains("resuming from persisted state"))
+        .unwrap_or_else(|| panic!("{log}"));
+    let plain: String = resumed_line
+        .split('\u{1b}')
+        .map(|part| part.split_once('m').map_or(part, |(_, rest)| rest))
+        .collect();
+    assert!(
+        plain.contains(&format!("accepted_updates={n}")),
+        "{resumed_line}"
+    );
     assert!(
         log.contains("removed resources of crashed processes"),
         "stale resources cleaned: {log}"

@@ -49,6 +49,10 @@ struct Args {
     /// Wait this long for a subscriber on both sensor services before the first frame (0: don't).
     #[arg(long, default_value_t = 10.0)]
     wait_subscribers: f64,
+    /// Seconds between the camera info and the first frame (0: none); below the calibrator's 1 s
+    /// no-input timeout.
+    #[arg(long, default_value_t = 0.5)]
+    lead_in: f64,
     /// Scan capacity of the LiDAR publisher (shared memory is sized for it at start).
     #[arg(long, default_value_t = 150_000)]
     max_scan_points: usize,
@@ -111,7 +115,7 @@ fn run(args: Args) -> Result<()> {
         },
     )?;
     let truth = GroundTruthPublisher::new(&opener)?;
-    producer.publish_camera_info(CameraInfo {
+    let info = CameraInfo {
         width: k.width,
         height: k.height,
         fx: k.fx,
@@ -120,7 +124,8 @@ fn run(args: Args) -> Result<()> {
         cy: k.cy,
         distortion_model: DISTORTION_NONE,
         ..Default::default()
-    })?;
+    };
+    producer.publish_camera_info(info)?;
 
     if args.wait_subscribers > 0.0 {
         let deadline = Instant::now() + Duration::from_secs_f64(args.wait_subscribers);
@@ -138,6 +143,13 @@ fn run(args: Args) -> Result<()> {
             }
             std::thread::sleep(Duration::from_millis(20));
         }
+    }
+    if args.lead_in > 0.0 {
+        // The camera info again, now that the consumers are connected, then a pause: a calibrator
+        // sets its estimator up for the camera (a few hundred ms of allocation) before the first
+        // frame instead of while frames queue.
+        producer.publish_camera_info(info)?;
+        std::thread::sleep(Duration::from_secs_f64(args.lead_in));
     }
     tracing::info!(
         frames = total,
