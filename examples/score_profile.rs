@@ -2,7 +2,10 @@
 //! window score (coarse and fine map) and the per-cloud means, so one can see whether the score peaks
 //! at the calibration and how sharply.
 //!
-//! `cargo run --release -p calib-examples --example score_profile -- [DRIVE_DIR|synthetic] [FRAMES]`
+//! `cargo run --release -p calib-examples --example score_profile -- [DRIVE_DIR|synthetic] [FRAMES]
+//! [START] [KEY=VALUE…]`: the keys of `EstimatorConfig::set`, plus `png=PATH` (an image of the newest
+//! frame's line points at the calibration, coloured by their distance to the nearest image line) and
+//! `steps=S` (profile steps of S·0.25° / S·2.5 cm instead of 0.25° / 2.5 cm).
 
 use anyhow::{Context, Result};
 use calib_core::geometry::{Delta, perturb};
@@ -11,8 +14,9 @@ use calib_core::{Estimator, EstimatorConfig, ScanView};
 use calib_datasets::FrameSource;
 
 fn main() -> Result<()> {
-    let args: Vec<String> = std::env::args().collect();
-    let which = args.get(1).map(String::as_str).unwrap_or("synthetic");
+    let all: Vec<String> = std::env::args().collect();
+    let (settings, args): (Vec<&String>, Vec<&String>) = all.iter().partition(|a| a.contains('='));
+    let which = args.get(1).map(|s| s.as_str()).unwrap_or("synthetic");
     let frames: usize = args
         .get(2)
         .map(|s| s.parse())
@@ -32,34 +36,22 @@ fn main() -> Result<()> {
         .unwrap_or(0);
     let t = source.t_calib();
     let mut cfg = EstimatorConfig::default();
-    // Experiment knobs (not a public interface): CALIB_MIN_SEG, CALIB_SIGMA, CALIB_TAU.
-    let env = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<f64>().ok());
-    if let Some(v) = env("CALIB_MIN_SEG") {
-        cfg.image.min_segment_px = v;
-    }
-    if let Some(v) = env("CALIB_SIGMA") {
-        cfg.image.fine_sigma_px = v as f32;
-    }
-    if let Some(v) = env("CALIB_TAU") {
-        cfg.image.coarse_tau_px = v as f32;
-    }
-    if let Some(v) = env("CALIB_LSD_SCALE") {
-        cfg.image.lsd_scale = v;
-    }
-    if let Some(v) = env("CALIB_MIN_JUMP") {
-        cfg.lidar.min_jump_m = v as f32;
-    }
-    if let Some(v) = env("CALIB_VJUMP") {
-        cfg.lidar.vertical_jump_rel = v as f32;
-    }
-    if let Some(v) = env("CALIB_HJUMP") {
-        cfg.lidar.horizontal_jump_rel = v as f32;
-    }
-    if let Some(v) = env("CALIB_DESKEW") {
-        cfg.lidar.deskew = v != 0.0;
-    }
-    if let Some(v) = env("CALIB_MIN_VSPAN_DEG") {
-        cfg.lidar.min_vertical_span_deg = v as f32;
+    let (mut png, mut scale) = (None, 1.0f64);
+    for kv in settings {
+        let (k, v) = kv.split_once('=').unwrap_or((kv, ""));
+        match k {
+            "png" => png = Some(std::path::PathBuf::from(v)),
+            _ => {
+                let v: f64 = v
+                    .parse()
+                    .with_context(|| format!("{kv:?}: the value is not a number"))?;
+                if k == "steps" {
+                    scale = v;
+                } else {
+                    cfg.set(k, v)?;
+                }
+            }
+        }
     }
     let mut est = Estimator::new(cfg, source.intrinsics(), t);
     for j in start..(start + frames).min(source.len()) {
@@ -79,7 +71,7 @@ fn main() -> Result<()> {
     if let Some((hz, vt)) = est.newest_lines() {
         let k = source.intrinsics();
         let d2 = est.last_line_distance2();
-        if let Ok(path) = std::env::var("CALIB_PROFILE_PNG") {
+        if let Some(path) = &png {
             // Gray image, kept segments blue, line points coloured by distance to the nearest line:
             // green <= 2 px, yellow <= 8 px, red beyond; horizontal points drawn as squares.
             let last = source.load((start + frames).min(source.len()) - 1)?;
@@ -135,7 +127,7 @@ fn main() -> Result<()> {
                     }
                 }
             }
-            img.save(&path)?;
+            img.save(path)?;
         }
         for (name, off) in [
             ("calibration", [0.0, 0.0, 0.0]),
@@ -186,14 +178,18 @@ fn main() -> Result<()> {
         }
     }
     // The estimator may have moved; profile around the calibration itself. One row per DoF: the
-    // window score at offsets -8..8 steps (0.25° or 2.5 cm), as a share of the best score of the row.
+    // window score at offsets -8..8 steps (0.25° or 2.5 cm, times `steps=`), as a share of the best
+    // score of the row.
     let names = ["rx", "ry", "rz", "tx", "ty", "tz"];
-    // Offsets in units of 0.25° / 2.5 cm, scaled by CALIB_PROFILE_SCALE (0.2: 0.05° / 5 mm steps).
-    let scale = env("CALIB_PROFILE_SCALE").unwrap_or(1.0);
+    let (deg, cm) = (0.25 * scale, 2.5 * scale);
     for stage in [Stage::Coarse, Stage::Fine] {
         println!(
-            "{} map: score / row max at offsets -2°..+2° (0.25° steps) or -20..+20 cm (2.5 cm steps)",
-            stage.name()
+            "{} map: score / row max at offsets -{}°..+{}° ({deg}° steps) or -{}..+{} cm ({cm} cm steps)",
+            stage.name(),
+            8.0 * deg,
+            8.0 * deg,
+            8.0 * cm,
+            8.0 * cm
         );
         for (axis, name) in names.iter().enumerate() {
             let row: Vec<f64> = (-8i32..=8)

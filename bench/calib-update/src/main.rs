@@ -1,6 +1,7 @@
 //! Per-frame update latency on real frames, per stage and total, p50/p90/p99/max.
 //!
-//! `cargo run --release -p calib-update-bench -- [--kitti-raw DIR] [--loops N] [--drift-seed S]`
+//! `cargo run --release -p calib-update-bench -- [--kitti-raw DIR] [--loops N] [--drift-seed S]
+//! [--set KEY=VALUE]…` (the keys of `EstimatorConfig::set`)
 //!
 //! Frames are decoded into memory first (decoding is the sensor driver's job, not the update's).
 //! Stages are timed one after another on one estimator (image features; LiDAR features with NDT and
@@ -32,6 +33,9 @@ struct Args {
     /// Seed of the paper-protocol drift applied to the scans (the search works harder under drift).
     #[arg(long, default_value_t = 1)]
     drift_seed: u64,
+    /// Override a tunable (`EstimatorConfig::set` keys); repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
 }
 
 fn main() -> Result<()> {
@@ -59,8 +63,18 @@ fn main() -> Result<()> {
     let new_hist = || Histogram::<u64>::new_with_bounds(1, 60_000_000, 3);
     let (mut h_img, mut h_lidar, mut h_search, mut h_total) =
         (new_hist()?, new_hist()?, new_hist()?, new_hist()?);
-    let mut staged = Estimator::new(EstimatorConfig::default(), source.intrinsics(), t_calib);
-    let mut deployed = Estimator::new(EstimatorConfig::default(), source.intrinsics(), t_calib);
+    let mut cfg = EstimatorConfig::default();
+    for kv in &args.set {
+        let (k, v) = kv
+            .split_once('=')
+            .with_context(|| format!("--set {kv:?}: expected KEY=VALUE"))?;
+        let v: f64 = v
+            .parse()
+            .with_context(|| format!("--set {kv:?}: the value is not a number"))?;
+        cfg.set(k, v).with_context(|| format!("--set {kv:?}"))?;
+    }
+    let mut staged = Estimator::new(cfg.clone(), source.intrinsics(), t_calib);
+    let mut deployed = Estimator::new(cfg, source.intrinsics(), t_calib);
     let us = |t: Instant| t.elapsed().as_micros() as u64;
     for f in 0..total_frames {
         let frame = &frames[f % frames.len()];
