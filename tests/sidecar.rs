@@ -137,6 +137,11 @@ fn kitti_replay_through_the_sidecar_gives_the_offline_estimates() {
             assert_eq!(l["state"], "initial");
             continue;
         };
+        // The held extrinsic, republished while no frame arrives (before the first one too, when the
+        // replay starts more than the 1 s timeout after the daemon): not an estimate of a frame.
+        if l["state"] == "no_input" {
+            continue;
+        }
         if let Some(prev) = last {
             assert!(frame > prev, "frames out of order: {prev} then {frame}");
         }
