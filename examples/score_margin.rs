@@ -6,7 +6,7 @@
 //! `cargo run --release -p calib-examples --example score_margin -- [DRIVE_DIR|synthetic] [KEY=VALUE…]`
 //! (the keys of `EstimatorConfig::set`).
 
-use anyhow::{Context, Result, bail};
+use anyhow::Result;
 use calib_core::geometry::{Delta, Pose, perturb};
 use calib_core::score::Stage;
 use calib_core::{Estimator, EstimatorConfig, ScanView};
@@ -17,13 +17,7 @@ fn main() -> Result<()> {
     let which = args.first().map(String::as_str).unwrap_or("synthetic");
     let mut cfg = EstimatorConfig::default();
     for kv in args.iter().skip(1) {
-        let Some((k, v)) = kv.split_once('=') else {
-            bail!("{kv:?}: expected KEY=VALUE");
-        };
-        let v: f64 = v
-            .parse()
-            .with_context(|| format!("{kv:?}: the value is not a number"))?;
-        cfg.set(k, v)?;
+        cfg.set_pair(kv)?;
     }
     // The estimator must not move: every window is scored around the calibration.
     cfg.gate_z = f64::INFINITY;

@@ -38,19 +38,14 @@ fn main() -> Result<()> {
     let mut cfg = EstimatorConfig::default();
     let (mut png, mut scale) = (None, 1.0f64);
     for kv in settings {
-        let (k, v) = kv.split_once('=').unwrap_or((kv, ""));
-        match k {
-            "png" => png = Some(std::path::PathBuf::from(v)),
-            _ => {
-                let v: f64 = v
-                    .parse()
-                    .with_context(|| format!("{kv:?}: the value is not a number"))?;
-                if k == "steps" {
-                    scale = v;
-                } else {
-                    cfg.set(k, v)?;
-                }
-            }
+        if let Some(path) = kv.strip_prefix("png=") {
+            png = Some(std::path::PathBuf::from(path));
+        } else if let Some(v) = kv.strip_prefix("steps=") {
+            scale = v
+                .parse()
+                .with_context(|| format!("{kv:?}: the value is not a number"))?;
+        } else {
+            cfg.set_pair(kv)?;
         }
     }
     let mut est = Estimator::new(cfg, source.intrinsics(), t);

@@ -65,13 +65,7 @@ fn main() -> Result<()> {
         (new_hist()?, new_hist()?, new_hist()?, new_hist()?);
     let mut cfg = EstimatorConfig::default();
     for kv in &args.set {
-        let (k, v) = kv
-            .split_once('=')
-            .with_context(|| format!("--set {kv:?}: expected KEY=VALUE"))?;
-        let v: f64 = v
-            .parse()
-            .with_context(|| format!("--set {kv:?}: the value is not a number"))?;
-        cfg.set(k, v).with_context(|| format!("--set {kv:?}"))?;
+        cfg.set_pair(kv).context("--set")?;
     }
     let mut staged = Estimator::new(cfg.clone(), source.intrinsics(), t_calib);
     let mut deployed = Estimator::new(cfg, source.intrinsics(), t_calib);

@@ -121,7 +121,40 @@ impl std::fmt::Display for UnknownKey {
 
 impl std::error::Error for UnknownKey {}
 
+/// Why a `KEY=VALUE` setting ([`EstimatorConfig::set_pair`]) was refused; each names the setting.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum SetError {
+    /// No `=` in it.
+    NotAPair(String),
+    /// The value is not a number.
+    NotANumber(String),
+    UnknownKey(UnknownKey),
+}
+
+impl std::fmt::Display for SetError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            SetError::NotAPair(kv) => write!(f, "{kv:?}: expected KEY=VALUE"),
+            SetError::NotANumber(kv) => write!(f, "{kv:?}: the value is not a number"),
+            SetError::UnknownKey(k) => write!(f, "{k}"),
+        }
+    }
+}
+
+impl std::error::Error for SetError {}
+
 impl EstimatorConfig {
+    /// A `KEY=VALUE` setting (`--set` on the command lines, the examples' arguments) by [`Self::set`].
+    pub fn set_pair(&mut self, kv: &str) -> Result<(), SetError> {
+        let (key, value) = kv
+            .split_once('=')
+            .ok_or_else(|| SetError::NotAPair(kv.to_string()))?;
+        let v: f64 = value
+            .parse()
+            .map_err(|_| SetError::NotANumber(kv.to_string()))?;
+        self.set(key, v).map_err(SetError::UnknownKey)
+    }
+
     /// Set a tunable by name (command-line `--set` and the daemon's TOML file share these keys).
     /// Steps set the start step, with the smallest step a quarter of it.
     pub fn set(&mut self, key: &str, v: f64) -> Result<(), UnknownKey> {
@@ -688,9 +721,11 @@ impl Estimator {
             let rotation_only =
                 perturb(&self.accepted, &Delta::new(d[0], d[1], d[2], 0.0, 0.0, 0.0));
             let rotation_moves = d.fixed_rows::<3>(0).norm() > 0.0;
-            let translation_earned = beats_by(&outcome.pose, &rotation_only, z_trans)
-                && (!rotation_moves || beats_by(&rotation_only, &self.accepted, z_frame));
-            let candidate = if d.fixed_rows::<3>(3).norm() > 0.0 && !translation_earned {
+            let translation_earned = || {
+                beats_by(&outcome.pose, &rotation_only, z_trans)
+                    && (!rotation_moves || beats_by(&rotation_only, &self.accepted, z_frame))
+            };
+            let candidate = if d.fixed_rows::<3>(3).norm() > 0.0 && !translation_earned() {
                 rotation_only
             } else {
                 outcome.pose
@@ -903,5 +938,29 @@ impl LocalMap {
             Err(NdtError::NoTarget) => LocalMapStatus::Reset(ResetReason::FirstScan),
             Err(_) => LocalMapStatus::Reset(ResetReason::Registration),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn settings_by_pair_name_the_bad_input() {
+        let mut cfg = EstimatorConfig::default();
+        cfg.set_pair("gate_z=6.5").expect("known key");
+        assert_eq!(cfg.gate_z, 6.5);
+        assert_eq!(
+            cfg.set_pair("gate_z"),
+            Err(SetError::NotAPair("gate_z".into()))
+        );
+        assert_eq!(
+            cfg.set_pair("gate_z=six"),
+            Err(SetError::NotANumber("gate_z=six".into()))
+        );
+        assert_eq!(
+            cfg.set_pair("no_such=1"),
+            Err(SetError::UnknownKey(UnknownKey("no_such".into())))
+        );
     }
 }

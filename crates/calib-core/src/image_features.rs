@@ -208,7 +208,9 @@ pub struct ImageFeatures {
     fine_lut: Vec<f32>,
     segments: Vec<[f32; 4]>,
     lsd_offset: f64,
+    /// Scratch of the box means: row sums, and `1 / box width` per column.
     box_tmp: Vec<f32>,
+    box_inv_w: Vec<f32>,
 }
 
 /// lsdetect subsamples by truncation (small pixel `x` reads original pixel `floor(x / scale)`) and
@@ -255,6 +257,7 @@ impl ImageFeatures {
             segments: Vec::with_capacity(4096),
             lsd_offset: lsd_subsample_offset(cfg_scale),
             box_tmp: vec![0.0; w * h],
+            box_inv_w: vec![0.0; w],
         }
     }
 
@@ -348,6 +351,11 @@ impl ImageFeatures {
         }
         let line_pixels = self.render_lines(row_start);
         let top = row_start * w;
+        let rows = self.height - row_start;
+        let radii = [
+            self.cfg.coarse_contrast_radius_px,
+            self.cfg.fine_contrast_radius_px,
+        ];
         for class in [HORIZONTAL, VERTICAL] {
             self.distance_transform(class, row_start);
             let (coarse, fine) = (&mut maps.coarse[class], &mut maps.fine[class]);
@@ -365,16 +373,11 @@ impl ImageFeatures {
                     (0.0, 0.0)
                 };
             }
-            let (rc, rf) = (
-                self.cfg.coarse_contrast_radius_px,
-                self.cfg.fine_contrast_radius_px,
-            );
-            let rows = self.height - row_start;
-            for (map, r) in [(&mut coarse.data, rc), (&mut fine.data, rf)] {
+            for (map, r) in [(&mut coarse.data, radii[0]), (&mut fine.data, radii[1])] {
                 subtract_local_mean(
                     &mut self.box_tmp,
                     &mut self.col_buf,
-                    &mut self.env_out,
+                    &mut self.box_inv_w,
                     w,
                     rows,
                     &mut map[top..],

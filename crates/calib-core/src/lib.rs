@@ -15,7 +15,7 @@ pub mod score;
 pub mod search;
 
 pub use estimator::{
-    CalibrationState, Estimator, EstimatorConfig, FrameReport, LocalMapStatus, Prepared,
+    CalibrationState, Estimator, EstimatorConfig, FrameReport, LocalMapStatus, Prepared, SetError,
     UnknownKey, UpdateError,
 };
 pub use geometry::{Intrinsics, Pose, PoseError};

@@ -204,12 +204,5 @@ fn run(args: Args) -> Result<()> {
 
 /// `--set KEY=VALUE`: a tunable of the estimator by name ([`EstimatorConfig::set`]).
 fn apply_override(cfg: &mut EstimatorConfig, kv: &str) -> Result<()> {
-    let Some((key, value)) = kv.split_once('=') else {
-        bail!("--set {kv:?}: expected KEY=VALUE")
-    };
-    let v: f64 = value
-        .parse()
-        .with_context(|| format!("--set {kv:?}: value is not a number"))?;
-    cfg.set(key, v)
-        .map_err(|e| anyhow::anyhow!("--set {kv:?}: {e}"))
+    cfg.set_pair(kv).context("--set")
 }
