@@ -6,6 +6,8 @@
 //! - coarse map `exp(-d / coarse_tau_px)`: wide, slowly decaying, pulls from ~2° away;
 //! - fine map `exp(-d² / (2 fine_sigma_px²))`: thin and steep, resolves ~0.1°.
 
+use crate::lsd::LineDetector;
+
 /// Pixel layouts the estimator accepts.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum PixelFormat {
@@ -47,8 +49,8 @@ pub enum ImageError {
         width: u32,
         height: u32,
     },
-    /// The line detector failed on the image.
-    LineDetector(String),
+    /// The line detector refused the image.
+    LineDetector(crate::lsd::LsdError),
 }
 
 impl std::fmt::Display for ImageError {
@@ -78,7 +80,7 @@ impl std::error::Error for ImageError {}
 /// Tunables of the image side.
 #[derive(Clone, Debug)]
 pub struct ImageConfig {
-    /// LSD working scale (lsdetect shrinks the image by this first).
+    /// LSD working scale (the detector shrinks the image by this first).
     pub lsd_scale: f64,
     /// Segments shorter than this (pixels) are dropped: the paper's "< 8 px".
     pub min_segment_px: f64,
@@ -188,8 +190,8 @@ pub struct ImageStats {
     pub line_pixels: usize,
 }
 
-/// The image-feature stage. Buffers are sized in [`ImageFeatures::new`]; the LSD call itself (lsdetect)
-/// allocates its own working memory per image.
+/// The image-feature stage. Every buffer, the line detector's included, is sized in
+/// [`ImageFeatures::new`].
 pub struct ImageFeatures {
     cfg: ImageConfig,
     width: usize,
@@ -207,13 +209,14 @@ pub struct ImageFeatures {
     coarse_lut: Vec<f32>,
     fine_lut: Vec<f32>,
     segments: Vec<[f32; 4]>,
+    lsd: LineDetector,
     lsd_offset: f64,
     /// Scratch of the box means: row sums, and `1 / box width` per column.
     box_tmp: Vec<f32>,
     box_inv_w: Vec<f32>,
 }
 
-/// lsdetect subsamples by truncation (small pixel `x` reads original pixel `floor(x / scale)`) and
+/// LSD subsamples by truncation (small pixel `x` reads original pixel `floor(x / scale)`) and
 /// reports `x / scale`, so its coordinates sit right of and below the image content. Measured on exact
 /// step edges (`segments_sit_on_the_edges`), the bias is half the mean truncation, `mean(frac(x /
 /// scale)) / 2` (0.19 px at scale 0.8, 0.17 px at 0.6): the pre-blur spreads the truncation.
@@ -255,6 +258,7 @@ impl ImageFeatures {
             coarse_lut,
             fine_lut,
             segments: Vec::with_capacity(4096),
+            lsd: LineDetector::new(w, h, cfg_scale),
             lsd_offset: lsd_subsample_offset(cfg_scale),
             box_tmp: vec![0.0; w * h],
             box_inv_w: vec![0.0; w],
@@ -323,31 +327,28 @@ impl ImageFeatures {
         if self.cfg.equalize {
             equalize(&mut self.gray[row_start * w..]);
         }
-        let mut found = lsdetect::detect(&self.gray[row_start * w..], w, rows, self.cfg.lsd_scale)
-            .map_err(|e| ImageError::LineDetector(e.to_string()))?;
-        for s in &mut found {
-            s.y1 += row_start as f64;
-            s.y2 += row_start as f64;
-        }
-        let b_top = row_start as f64;
+        let found = self
+            .lsd
+            .detect(&self.gray[row_start * w..], w, rows)
+            .map_err(ImageError::LineDetector)?;
+        let segments_detected = found.len();
+        let top = row_start as f32;
         self.segments.clear();
-        let b = self.cfg.border_px as f64;
-        let (wf, hf) = (self.width as f64, self.height as f64);
-        for s in &found {
-            if s.length() < self.cfg.min_segment_px {
+        let b = self.cfg.border_px as f32;
+        let (wf, hf) = (self.width as f32, self.height as f32);
+        let off = self.lsd_offset as f32;
+        for s in found {
+            if (s.length() as f64) < self.cfg.min_segment_px {
                 continue;
             }
+            let (y1, y2) = (s.y1 + top, s.y2 + top);
             let inside =
-                |x: f64, y: f64| x >= b && y >= b + b_top && x <= wf - 1.0 - b && y <= hf - 1.0 - b;
-            if !inside(s.x1, s.y1) && !inside(s.x2, s.y2) {
+                |x: f32, y: f32| x >= b && y >= b + top && x <= wf - 1.0 - b && y <= hf - 1.0 - b;
+            if !inside(s.x1, y1) && !inside(s.x2, y2) {
                 continue;
             }
-            self.segments.push([
-                (s.x1 - self.lsd_offset) as f32,
-                (s.y1 - self.lsd_offset) as f32,
-                (s.x2 - self.lsd_offset) as f32,
-                (s.y2 - self.lsd_offset) as f32,
-            ]);
+            self.segments
+                .push([s.x1 - off, y1 - off, s.x2 - off, y2 - off]);
         }
         let line_pixels = self.render_lines(row_start);
         let top = row_start * w;
@@ -391,7 +392,7 @@ impl ImageFeatures {
             *o = a.min(b);
         }
         Ok(ImageStats {
-            segments_detected: found.len(),
+            segments_detected,
             segments_kept: self.segments.len(),
             line_pixels,
         })

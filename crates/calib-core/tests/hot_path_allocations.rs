@@ -1,6 +1,5 @@
-//! After warm-up, the LiDAR stage (features, NDT, local map) and the search stage allocate nothing.
-//! The image stage's LSD call (lsdetect) allocates its own working memory; that is measured and
-//! reported here, not hidden.
+//! After warm-up, none of the three stages allocates: image (LSD, distance transforms, maps), LiDAR
+//! (features, NDT, local map) and search.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -35,7 +34,7 @@ unsafe impl GlobalAlloc for Counting {
 static GLOBAL: Counting = Counting;
 
 #[test]
-fn lidar_and_search_stages_allocate_nothing_after_warm_up() {
+fn no_stage_allocates_after_warm_up() {
     // The estimator runs on a worker of its pool (as in the daemon): jobs injected into a pool from
     // outside go through rayon's injector queue, which allocates a block every few dozen jobs.
     let pool = rayon::ThreadPoolBuilder::new()
@@ -88,5 +87,9 @@ fn run_frames() {
     assert!(
         search_allocs[4..].iter().all(|&n| n == 0),
         "search stage allocates: {search_allocs:?}"
+    );
+    assert!(
+        image_allocs[4..].iter().all(|&n| n == 0),
+        "image stage allocates: {image_allocs:?}"
     );
 }
