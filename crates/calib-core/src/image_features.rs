@@ -202,18 +202,39 @@ pub struct ImageFeatures {
     dist2_of: [Vec<f32>; 2],
     /// Distance to the nearest line of either class.
     dist2: Vec<f32>,
-    col_buf: Vec<f32>,
-    env_v: Vec<usize>,
-    env_z: Vec<f32>,
-    env_out: Vec<f32>,
+    /// Working memory of each orientation class's distance transform and maps: the two classes run
+    /// side by side.
+    scratch: [ClassScratch; 2],
     coarse_lut: Vec<f32>,
     fine_lut: Vec<f32>,
     segments: Vec<[f32; 4]>,
     lsd: LineDetector,
     lsd_offset: f64,
-    /// Scratch of the box means: row sums, and `1 / box width` per column.
+}
+
+/// Scratch of one class: the 1-D transform's envelope, and the box means' row sums and
+/// `1 / box width` per column.
+struct ClassScratch {
+    col_buf: Vec<f32>,
+    env_v: Vec<usize>,
+    env_z: Vec<f32>,
+    env_out: Vec<f32>,
     box_tmp: Vec<f32>,
     box_inv_w: Vec<f32>,
+}
+
+impl ClassScratch {
+    fn new(w: usize, h: usize) -> Self {
+        let n = w.max(h);
+        ClassScratch {
+            col_buf: vec![0.0; n],
+            env_v: vec![0; n],
+            env_z: vec![0.0; n + 1],
+            env_out: vec![0.0; n],
+            box_tmp: vec![0.0; w * h],
+            box_inv_w: vec![0.0; w],
+        }
+    }
 }
 
 /// LSD subsamples by truncation (small pixel `x` reads original pixel `floor(x / scale)`) and
@@ -234,7 +255,6 @@ const LUT_MAX_PX: usize = 160;
 impl ImageFeatures {
     pub fn new(width: u32, height: u32, cfg: ImageConfig) -> Self {
         let (w, h) = (width as usize, height as usize);
-        let n = w.max(h);
         let cfg_scale = cfg.lsd_scale;
         let lut_len = LUT_MAX_PX * LUT_MAX_PX + 1;
         let coarse_lut = (0..lut_len)
@@ -251,17 +271,12 @@ impl ImageFeatures {
             lines: [vec![0; w * h], vec![0; w * h]],
             dist2_of: [vec![0.0; w * h], vec![0.0; w * h]],
             dist2: vec![0.0; w * h],
-            col_buf: vec![0.0; n],
-            env_v: vec![0; n],
-            env_z: vec![0.0; n + 1],
-            env_out: vec![0.0; n],
+            scratch: [ClassScratch::new(w, h), ClassScratch::new(w, h)],
             coarse_lut,
             fine_lut,
             segments: Vec::with_capacity(4096),
             lsd: LineDetector::new(w, h, cfg_scale),
             lsd_offset: lsd_subsample_offset(cfg_scale),
-            box_tmp: vec![0.0; w * h],
-            box_inv_w: vec![0.0; w],
         }
     }
 
@@ -352,40 +367,31 @@ impl ImageFeatures {
         }
         let line_pixels = self.render_lines(row_start);
         let top = row_start * w;
-        let rows = self.height - row_start;
         let radii = [
             self.cfg.coarse_contrast_radius_px,
             self.cfg.fine_contrast_radius_px,
         ];
-        for class in [HORIZONTAL, VERTICAL] {
-            self.distance_transform(class, row_start);
-            let (coarse, fine) = (&mut maps.coarse[class], &mut maps.fine[class]);
-            coarse.data[..top].fill(0.0);
-            fine.data[..top].fill(0.0);
-            let cells = coarse.data[top..]
-                .iter_mut()
-                .zip(fine.data[top..].iter_mut())
-                .zip(&self.dist2_of[class][top..]);
-            for ((c, f), &d2) in cells {
-                let k = d2 as usize;
-                (*c, *f) = if k < self.coarse_lut.len() {
-                    (self.coarse_lut[k], self.fine_lut[k])
-                } else {
-                    (0.0, 0.0)
-                };
-            }
-            for (map, r) in [(&mut coarse.data, radii[0]), (&mut fine.data, radii[1])] {
-                subtract_local_mean(
-                    &mut self.box_tmp,
-                    &mut self.col_buf,
-                    &mut self.box_inv_w,
-                    w,
-                    rows,
-                    &mut map[top..],
-                    r,
-                );
-            }
-        }
+        let luts = (&self.coarse_lut[..], &self.fine_lut[..]);
+        let [lines_h, lines_v] = &self.lines;
+        let [dist_h, dist_v] = &mut self.dist2_of;
+        let [scratch_h, scratch_v] = &mut self.scratch;
+        let [coarse_h, coarse_v] = &mut maps.coarse;
+        let [fine_h, fine_v] = &mut maps.fine;
+        let (width, height) = (self.width, self.height);
+        rayon::join(
+            || {
+                class_maps(
+                    lines_h, dist_h, coarse_h, fine_h, scratch_h, luts, radii, width, height,
+                    row_start,
+                )
+            },
+            || {
+                class_maps(
+                    lines_v, dist_v, coarse_v, fine_v, scratch_v, luts, radii, width, height,
+                    row_start,
+                )
+            },
+        );
         self.dist2[..top].fill(1e20);
         let [dh, dv] = &self.dist2_of;
         for ((o, &a), &b) in self.dist2[top..].iter_mut().zip(&dh[top..]).zip(&dv[top..]) {
@@ -459,48 +465,113 @@ impl ImageFeatures {
 
     /// Exact squared Euclidean distance to the nearest line pixel (Felzenszwalb & Huttenlocher's
     /// lower envelope of parabolas, once along columns and once along rows).
+    #[cfg(test)]
     fn distance_transform(&mut self, class: usize, row_start: usize) {
-        let w = self.width;
-        let h = self.height - row_start;
-        let top = row_start * w;
-        let inf = 1e20f32;
-        // Vertical pass. For a binary image Felzenszwalb–Huttenlocher's first 1-D pass is the squared
-        // distance to the nearest line pixel of the same column: two row-major sweeps give it exactly,
-        // without walking the image column by column (strided, cache-hostile).
-        let (lines, d) = (&self.lines[class][top..], &mut self.dist2_of[class][top..]);
-        for x in 0..w {
-            d[x] = if lines[x] != 0 { 0.0 } else { inf };
+        distance_transform(
+            &self.lines[class],
+            &mut self.dist2_of[class],
+            &mut self.scratch[class],
+            self.width,
+            self.height,
+            row_start,
+        );
+    }
+}
+
+/// One orientation class below `row_start`: the exact distance transform of its line image, then its
+/// coarse and fine maps (fall-off by look-up, less the local box mean).
+#[allow(clippy::too_many_arguments)]
+fn class_maps(
+    lines: &[u8],
+    dist2: &mut [f32],
+    coarse: &mut ScoreMap,
+    fine: &mut ScoreMap,
+    scratch: &mut ClassScratch,
+    (coarse_lut, fine_lut): (&[f32], &[f32]),
+    radii: [usize; 2],
+    w: usize,
+    height: usize,
+    row_start: usize,
+) {
+    distance_transform(lines, dist2, scratch, w, height, row_start);
+    let top = row_start * w;
+    let rows = height - row_start;
+    coarse.data[..top].fill(0.0);
+    fine.data[..top].fill(0.0);
+    let cells = coarse.data[top..]
+        .iter_mut()
+        .zip(fine.data[top..].iter_mut())
+        .zip(&dist2[top..]);
+    for ((c, f), &d2) in cells {
+        let k = d2 as usize;
+        (*c, *f) = if k < coarse_lut.len() {
+            (coarse_lut[k], fine_lut[k])
+        } else {
+            (0.0, 0.0)
+        };
+    }
+    for (map, r) in [(&mut coarse.data, radii[0]), (&mut fine.data, radii[1])] {
+        subtract_local_mean(
+            &mut scratch.box_tmp,
+            &mut scratch.col_buf,
+            &mut scratch.box_inv_w,
+            w,
+            rows,
+            &mut map[top..],
+            r,
+        );
+    }
+}
+
+/// Squared Euclidean distance (px²) of every pixel below `row_start` to the nearest line pixel below
+/// it (Felzenszwalb–Huttenlocher).
+fn distance_transform(
+    lines: &[u8],
+    dist2: &mut [f32],
+    scratch: &mut ClassScratch,
+    w: usize,
+    height: usize,
+    row_start: usize,
+) {
+    let h = height - row_start;
+    let top = row_start * w;
+    let inf = 1e20f32;
+    // Vertical pass. For a binary image Felzenszwalb–Huttenlocher's first 1-D pass is the squared
+    // distance to the nearest line pixel of the same column: two row-major sweeps give it exactly,
+    // without walking the image column by column (strided, cache-hostile).
+    let (lines, d) = (&lines[top..], &mut dist2[top..]);
+    for x in 0..w {
+        d[x] = if lines[x] != 0 { 0.0 } else { inf };
+    }
+    for y in 1..h {
+        let (above, rest) = d.split_at_mut(y * w);
+        let above = &above[(y - 1) * w..];
+        let row = &mut rest[..w];
+        for ((o, &a), &l) in row.iter_mut().zip(above).zip(&lines[y * w..(y + 1) * w]) {
+            *o = if l != 0 { 0.0 } else { a + 1.0 };
         }
-        for y in 1..h {
-            let (above, rest) = d.split_at_mut(y * w);
-            let above = &above[(y - 1) * w..];
-            let row = &mut rest[..w];
-            for ((o, &a), &l) in row.iter_mut().zip(above).zip(&lines[y * w..(y + 1) * w]) {
-                *o = if l != 0 { 0.0 } else { a + 1.0 };
-            }
+    }
+    for y in (0..h.saturating_sub(1)).rev() {
+        let (head, below) = d.split_at_mut((y + 1) * w);
+        let row = &mut head[y * w..];
+        for (o, &b) in row.iter_mut().zip(&below[..w]) {
+            *o = o.min(b + 1.0);
         }
-        for y in (0..h.saturating_sub(1)).rev() {
-            let (head, below) = d.split_at_mut((y + 1) * w);
-            let row = &mut head[y * w..];
-            for (o, &b) in row.iter_mut().zip(&below[..w]) {
-                *o = o.min(b + 1.0);
-            }
-        }
-        for v in d[..h * w].iter_mut() {
-            *v = if *v >= 1e19 { inf } else { *v * *v };
-        }
-        // Horizontal pass: the exact 1-D transform of each row.
-        for y in 0..h {
-            let row = &mut d[y * w..(y + 1) * w];
-            self.col_buf[..w].copy_from_slice(row);
-            edt_1d(
-                &self.col_buf[..w],
-                &mut self.env_out[..w],
-                &mut self.env_v,
-                &mut self.env_z,
-            );
-            row.copy_from_slice(&self.env_out[..w]);
-        }
+    }
+    for v in d[..h * w].iter_mut() {
+        *v = if *v >= 1e19 { inf } else { *v * *v };
+    }
+    // Horizontal pass: the exact 1-D transform of each row.
+    for y in 0..h {
+        let row = &mut d[y * w..(y + 1) * w];
+        scratch.col_buf[..w].copy_from_slice(row);
+        edt_1d(
+            &scratch.col_buf[..w],
+            &mut scratch.env_out[..w],
+            &mut scratch.env_v,
+            &mut scratch.env_z,
+        );
+        row.copy_from_slice(&scratch.env_out[..w]);
     }
 }
 
