@@ -201,6 +201,14 @@ impl EstimatorConfig {
             "max_range_m" => self.lidar.max_range_m = v as f32,
             "min_vertical_span_deg" => self.lidar.min_vertical_span_deg = v as f32,
             "max_line_width_px" => self.lidar.max_line_width_px = v as f32,
+            "deskew" => self.lidar.deskew = v != 0.0,
+            "sweep_clockwise" => {
+                self.lidar.sweep = if v != 0.0 {
+                    crate::lidar_features::Sweep::Clockwise
+                } else {
+                    crate::lidar_features::Sweep::CounterClockwise
+                }
+            }
             _ => return Err(UnknownKey(key.to_string())),
         }
         Ok(())

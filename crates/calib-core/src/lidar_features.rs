@@ -28,6 +28,20 @@ pub enum RingMode {
     },
 }
 
+/// Which way a spinning sensor's head turns over time, seen from above (z up).
+///
+/// A property of the sensor, not of the order its driver stores points in: KITTI's files list each
+/// ring in ascending azimuth (counter-clockwise), while its HDL-64E sweeps clockwise (KISS-ICP's
+/// KITTI loader times points the same way). Measured on the shared KITTI drive: de-skewing with the
+/// sweep taken from the file order moved the vertical line points' best yaw from −0.15° (no de-skew)
+/// to −0.25° off the calibration; with the clockwise sweep it is −0.10° (`yaw` of the vertical
+/// points, all 36 frames).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Sweep {
+    Clockwise,
+    CounterClockwise,
+}
+
 /// Tunables of the LiDAR side.
 #[derive(Clone, Debug)]
 pub struct LidarConfig {
@@ -53,9 +67,11 @@ pub struct LidarConfig {
     pub min_cluster_points: usize,
     /// Filter 2: clusters whose projection spans fewer pixels are dropped (the paper's 8 px).
     pub min_line_px: f32,
-    /// Sweep rate (Hz) and the azimuth (radians, LiDAR frame) the sensor faces when the camera fires;
-    /// used to undo the motion distortion of the sweep. KITTI: 10 Hz, triggered facing forward.
+    /// Sweep rate (Hz), direction, and the azimuth (radians, LiDAR frame) the sensor faces when the
+    /// camera fires; used to undo the motion distortion of the sweep. KITTI: 10 Hz, clockwise,
+    /// triggered facing forward.
     pub rate_hz: f64,
+    pub sweep: Sweep,
     pub trigger_azimuth: f32,
     pub deskew: bool,
     /// Score weight of a line point is `sqrt(jump / full_weight_jump_m)`, capped at 1; 0 weighs all
@@ -93,6 +109,7 @@ impl Default for LidarConfig {
             min_cluster_points: 3,
             min_line_px: 8.0,
             rate_hz: 10.0,
+            sweep: Sweep::Clockwise,
             trigger_azimuth: 0.0,
             deskew: true,
             full_weight_jump_m: 0.0,
@@ -287,8 +304,6 @@ pub struct LidarFeatures {
     background: Vec<u32>,
     stack: Vec<u32>,
     members: Vec<u32>,
-    /// +1 when the azimuth grows along the scan order (counter-clockwise), −1 otherwise.
-    spin: f32,
     /// Mean elevation step between adjacent rows (radians).
     ring_spacing: f32,
 }
@@ -320,7 +335,6 @@ impl LidarFeatures {
             background: vec![NONE; cells],
             stack: Vec::with_capacity(cells),
             members: Vec::with_capacity(cells),
-            spin: 1.0,
             ring_spacing: 0.007,
         }
     }
@@ -330,7 +344,7 @@ impl LidarFeatures {
     }
 
     /// Undo the sweep's motion distortion on extracted line points: a point at azimuth `θ` was measured
-    /// `δt = spin · wrap(θ − trigger) / (2π · rate)` after the moment the camera fired (the sensor faced
+    /// `δt = ∓wrap(θ − trigger) / (2π · rate)` (− for a clockwise sweep) after the moment the camera fired (the sensor faced
     /// `trigger_azimuth`), while the sensor moved by `motion` per `period_s`. At 10 m/s the uncorrected
     /// shift reaches 0.4° at the image border for points 10 m away, and it is the same sign on both
     /// sides: it looks like a yaw error. `motion` maps points of this scan into the previous scan's frame.
@@ -354,7 +368,10 @@ impl LidarFeatures {
                 let mut d = y.atan2(x) - trigger_azimuth as f64;
                 d = (d + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
                     - std::f64::consts::PI;
-                let dt = self.spin as f64 * d / omega;
+                let dt = match self.cfg.sweep {
+                    Sweep::Clockwise => -d / omega,
+                    Sweep::CounterClockwise => d / omega,
+                };
                 // The pose at time dt relative to the trigger: exp(dt·ξ) with ξ the velocity twist.
                 let rot = nalgebra::UnitQuaternion::from_scaled_axis(w * dt);
                 let p = rot * nalgebra::Vector3::new(x, y, z) + v * dt;
@@ -531,7 +548,6 @@ impl LidarFeatures {
             prev = az;
         }
         let dir = if votes >= 0 { 1.0f32 } else { -1.0 };
-        self.spin = dir;
         let mut ring = 0usize;
         let mut prev = f32::NAN;
         for (i, p) in pts.iter().enumerate() {
@@ -874,5 +890,34 @@ impl LidarFeatures {
         }
         stats.kept_h = out.horizontal.len();
         stats.kept_v = out.vertical.len();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Driving forward at 10 m/s under a clockwise 10 Hz sweep triggered facing forward: a point 45°
+    /// to the left was measured 12.5 ms before the camera fired, from 12.5 cm further back; one 45°
+    /// to the right 12.5 ms after, from 12.5 cm further on. A counter-clockwise sweep is the mirror.
+    #[test]
+    fn deskew_follows_the_sweep_direction() {
+        let motion = Pose::translation(1.0, 0.0, 0.0);
+        let (c, s) = (10.0f32 * 0.5f32.sqrt(), 10.0f32 * 0.5f32.sqrt());
+        for (sweep, left_dx) in [(Sweep::Clockwise, -0.125), (Sweep::CounterClockwise, 0.125)] {
+            let cfg = LidarConfig {
+                sweep,
+                ..LidarConfig::default()
+            };
+            let f = LidarFeatures::new(cfg, 16);
+            let mut cloud = LineCloud::with_capacity(4);
+            cloud.vertical.push_weighted([c, s, 0.0], 1.0);
+            cloud.vertical.push_weighted([c, -s, 0.0], 1.0);
+            f.deskew(&mut cloud, &motion, 0.1, 10.0, 0.0);
+            let v = &cloud.vertical;
+            assert!((v.x[0] - (c + left_dx)).abs() < 1e-4, "{sweep:?}: {}", v.x[0]);
+            assert!((v.x[1] - (c - left_dx)).abs() < 1e-4, "{sweep:?}: {}", v.x[1]);
+            assert!((v.y[0] - s).abs() < 1e-6 && (v.y[1] + s).abs() < 1e-6);
+        }
     }
 }
