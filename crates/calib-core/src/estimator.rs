@@ -611,28 +611,7 @@ impl Estimator {
         // wide map has no translation resolution anyway), then, once enough points sit near lines,
         // the fine 6-DoF climb on the thin map from there. Running the coarse climb every frame keeps
         // a sudden mount shift of a degree within reach of the fine stage.
-        let (grid_start, _) = self.searcher.best_rotation_on_grid(
-            window,
-            &k,
-            &self.accepted,
-            Stage::Coarse,
-            alpha,
-            self.cfg.coarse_grid_step_deg.to_radians(),
-            self.cfg.coarse_grid_half,
-            &bounds,
-        );
-        let coarse = self.searcher.climb(
-            window,
-            &k,
-            &grid_start,
-            Stage::Coarse,
-            alpha,
-            self.cfg.coarse_steps,
-            self.cfg.coarse_min_steps,
-            self.cfg.max_moves,
-            self.cfg.max_evaluations,
-            &bounds,
-        );
+        let coarse = coarse_search(&mut self.searcher, &self.cfg, window, &k, &bounds);
         // Coarse ↔ fine on the grey-area share of the newest frame at the coarse result: the share of
         // its points within `grey_radius_px` of an image line (from the newest image's distance
         // transform), with hysteresis.
@@ -650,48 +629,11 @@ impl Estimator {
         };
         let stage = self.stage;
         report.stage = stage;
-        let mut outcome = coarse;
-        if stage == Stage::Fine {
-            // Rotation first on the thin map (26 neighbours a pass, so the budget buys many passes),
-            // then the paper's full 6-DoF climb over all 728 neighbours from there.
-            let mut moves = coarse.moves;
-            let mut evaluations = coarse.evaluations;
-            let mut pose = coarse.pose;
-            let rotation_only = Steps {
-                trans: 0.0,
-                ..self.cfg.fine_steps
-            };
-            let rotation_min = Steps {
-                trans: 0.0,
-                ..self.cfg.fine_min_steps
-            };
-            for (start, min) in [
-                (rotation_only, rotation_min),
-                (self.cfg.fine_steps, self.cfg.fine_min_steps),
-            ] {
-                let fine = self.searcher.climb(
-                    window,
-                    &k,
-                    &pose,
-                    Stage::Fine,
-                    alpha,
-                    start,
-                    min,
-                    self.cfg.max_moves.saturating_sub(moves),
-                    self.cfg.max_evaluations.saturating_sub(evaluations),
-                    &bounds,
-                );
-                moves += fine.moves;
-                evaluations += fine.evaluations;
-                pose = fine.pose;
-                outcome = crate::search::SearchOutcome {
-                    moves,
-                    evaluations,
-                    start_score: coarse.start_score,
-                    ..fine
-                };
-            }
-        }
+        let outcome = if stage == Stage::Fine {
+            fine_search(&mut self.searcher, &self.cfg, window, &k, &coarse, &bounds)
+        } else {
+            coarse
+        };
         report.moves = outcome.moves;
         report.evaluations = outcome.evaluations + 2 * crate::search::NEIGHBOURS;
 
@@ -709,15 +651,8 @@ impl Estimator {
             );
             let full = window.len() >= self.cfg.window.max(1);
             let beats_by = |a: &Pose, b: &Pose, z_frame: f64| {
-                let (pa, pb) = (Projection::new(&k, a), Projection::new(&k, b));
-                let (mut total, mut var) = (0.0, 0.0);
-                let each = window.iter().all(|f| {
-                    let (gain, se) = f.paired_gain(&pa, &pb, stage, alpha);
-                    total += gain;
-                    var += se * se;
-                    gain > z_frame * se && gain > 0.0
-                });
-                full && each && total > z * var.sqrt()
+                let (each, total, se) = window_gain(window, &k, a, b, stage, alpha, z_frame);
+                full && each && total > z * se
             };
             // The translation part must earn its place on its own: against the same rotation with the
             // old translation, which itself must beat the old extrinsic. Translation is weakly
@@ -826,6 +761,114 @@ impl Estimator {
             }
         }
     }
+}
+
+/// The coarse stage: the best rotation of a grid around the start, then the first-better climb on the
+/// wide map (rotation only: its steps' translation part is zero, and the wide map has no translation
+/// resolution anyway). Run every frame, it keeps a sudden mount shift of a degree within reach of the
+/// fine stage.
+fn coarse_search(
+    searcher: &mut Searcher,
+    cfg: &EstimatorConfig,
+    window: &[&WindowFrame],
+    k: &Intrinsics,
+    bounds: &Bounds,
+) -> crate::search::SearchOutcome {
+    let (grid_start, _) = searcher.best_rotation_on_grid(
+        window,
+        k,
+        &bounds.start,
+        Stage::Coarse,
+        cfg.alpha,
+        cfg.coarse_grid_step_deg.to_radians(),
+        cfg.coarse_grid_half,
+        bounds,
+    );
+    searcher.climb(
+        window,
+        k,
+        &grid_start,
+        Stage::Coarse,
+        cfg.alpha,
+        cfg.coarse_steps,
+        cfg.coarse_min_steps,
+        cfg.max_moves,
+        cfg.max_evaluations,
+        bounds,
+    )
+}
+
+/// The fine stage from the coarse result, on the thin map: a rotation-only climb (26 neighbours a
+/// pass, so the budget buys many passes), then the paper's full 6-DoF climb over all 728 neighbours,
+/// within what is left of the iteration caps.
+fn fine_search(
+    searcher: &mut Searcher,
+    cfg: &EstimatorConfig,
+    window: &[&WindowFrame],
+    k: &Intrinsics,
+    coarse: &crate::search::SearchOutcome,
+    bounds: &Bounds,
+) -> crate::search::SearchOutcome {
+    let mut moves = coarse.moves;
+    let mut evaluations = coarse.evaluations;
+    let mut outcome = *coarse;
+    let rotation_only = Steps {
+        trans: 0.0,
+        ..cfg.fine_steps
+    };
+    let rotation_min = Steps {
+        trans: 0.0,
+        ..cfg.fine_min_steps
+    };
+    for (start, min) in [
+        (rotation_only, rotation_min),
+        (cfg.fine_steps, cfg.fine_min_steps),
+    ] {
+        let fine = searcher.climb(
+            window,
+            k,
+            &outcome.pose,
+            Stage::Fine,
+            cfg.alpha,
+            start,
+            min,
+            cfg.max_moves.saturating_sub(moves),
+            cfg.max_evaluations.saturating_sub(evaluations),
+            bounds,
+        );
+        moves += fine.moves;
+        evaluations += fine.evaluations;
+        outcome = crate::search::SearchOutcome {
+            moves,
+            evaluations,
+            start_score: coarse.start_score,
+            ..fine
+        };
+    }
+    outcome
+}
+
+/// Score gain of `a` over `b`, frame by frame: whether every frame prefers `a` by more than `z_frame`
+/// standard errors of its own per-point differences, and the gain and its standard error summed over
+/// the frames.
+fn window_gain(
+    window: &[&WindowFrame],
+    k: &Intrinsics,
+    a: &Pose,
+    b: &Pose,
+    stage: Stage,
+    alpha: f32,
+    z_frame: f64,
+) -> (bool, f64, f64) {
+    let (pa, pb) = (Projection::new(k, a), Projection::new(k, b));
+    let (mut total, mut var, mut each) = (0.0, 0.0, true);
+    for f in window {
+        let (gain, se) = f.paired_gain(&pa, &pb, stage, alpha);
+        total += gain;
+        var += se * se;
+        each &= gain > z_frame * se && gain > 0.0;
+    }
+    (each, total, var.sqrt())
 }
 
 /// The LiDAR half of a frame: features of the current scan plus the previous ones, registered by NDT

@@ -915,8 +915,16 @@ mod tests {
             cloud.vertical.push_weighted([c, -s, 0.0], 1.0);
             f.deskew(&mut cloud, &motion, 0.1, 10.0, 0.0);
             let v = &cloud.vertical;
-            assert!((v.x[0] - (c + left_dx)).abs() < 1e-4, "{sweep:?}: {}", v.x[0]);
-            assert!((v.x[1] - (c - left_dx)).abs() < 1e-4, "{sweep:?}: {}", v.x[1]);
+            assert!(
+                (v.x[0] - (c + left_dx)).abs() < 1e-4,
+                "{sweep:?}: {}",
+                v.x[0]
+            );
+            assert!(
+                (v.x[1] - (c - left_dx)).abs() < 1e-4,
+                "{sweep:?}: {}",
+                v.x[1]
+            );
             assert!((v.y[0] - s).abs() < 1e-6 && (v.y[1] + s).abs() < 1e-6);
         }
     }
