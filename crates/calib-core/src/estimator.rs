@@ -695,6 +695,11 @@ impl Estimator {
         report.state = if self.correcting && report.updated && calibrated_now {
             self.correcting = false;
             CalibrationState::Converged
+        } else if self.correcting && calibrated_now {
+            // The held extrinsic scores as calibrated again without a change (a detection on a
+            // cluttered window that the next frames do not confirm): back to monitoring.
+            self.correcting = false;
+            CalibrationState::Monitoring
         } else if self.correcting {
             CalibrationState::Correcting
         } else {
