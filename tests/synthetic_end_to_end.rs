@@ -56,9 +56,13 @@ fn a_half_degree_jump_mid_run_is_detected_and_corrected() {
         r.errors[..10].iter().all(|e| e.max_axis_deg() < 0.05),
         "moved before the jump"
     );
-    // The jump is detected within two frames…
+    // The jump is detected within two frames (`converged` is only reported by a detection that the
+    // same frame's update resolved)…
     assert!(
-        r.states[10..13].contains(&CalibrationState::Correcting),
+        r.states[10..13].iter().any(|s| matches!(
+            s,
+            CalibrationState::Correcting | CalibrationState::Converged
+        )),
         "no miscalibration detected after the jump: {:?}",
         &r.states[10..13]
     );
