@@ -17,15 +17,16 @@ fn kitti_without_drift_the_published_extrinsic_stays_within_noise() {
 }
 
 #[test]
-fn kitti_paper_protocol_is_never_worse_than_doing_nothing() {
+fn kitti_paper_protocol_is_tracked() {
     let source = FrameSource::kitti_raw(&kitti_drive()).expect("KITTI drive opens");
     let n = source.len();
     let drift = Drift::paper(1, n as u64);
     let r = run(&source, &drift, n);
     let est = mean_axis_deg(&r.errors, 10);
     let none = mean_axis_deg(&r.uncorrected, 10);
+    // Measured: 0.254° against 1.563° uncorrected (one pass of the drive, seed 1).
     assert!(
-        est <= none,
-        "estimate {est:.3}° is worse than the uncorrected calibration {none:.3}°"
+        est < 0.4 && est < 0.3 * none,
+        "estimate {est:.3}° against {none:.3}° uncorrected"
     );
 }
