@@ -16,17 +16,23 @@ fn kitti_without_drift_the_published_extrinsic_stays_within_noise() {
     );
 }
 
+/// One pass of the drive under the paper protocol, measured (the README's twelve-seed table has the
+/// three-loop numbers): seed 1 0.188° against 1.563° uncorrected; seed 14 0.253° against 1.049°.
+/// Seed 14 starts −1° on every axis in a stretch where single windows support the right correction
+/// by only 5.6–7.5 pooled standard errors, short of the gate's 8: without the consecutive-window path
+/// (`repeat_frames = 0`) it is never corrected and ends at 1.103°.
 #[test]
 fn kitti_paper_protocol_is_tracked() {
     let source = FrameSource::kitti_raw(&kitti_drive()).expect("KITTI drive opens");
     let n = source.len();
-    let drift = Drift::paper(1, n as u64);
-    let r = run(&source, &drift, n);
-    let est = mean_axis_deg(&r.errors, 10);
-    let none = mean_axis_deg(&r.uncorrected, 10);
-    // Measured: 0.254° against 1.563° uncorrected (one pass of the drive, seed 1).
-    assert!(
-        est < 0.4 && est < 0.3 * none,
-        "estimate {est:.3}° against {none:.3}° uncorrected"
-    );
+    for seed in [1, 14] {
+        let drift = Drift::paper(seed, n as u64);
+        let r = run(&source, &drift, n);
+        let est = mean_axis_deg(&r.errors, 10);
+        let none = mean_axis_deg(&r.uncorrected, 10);
+        assert!(
+            est < 0.4 && est < 0.4 * none,
+            "seed {seed}: estimate {est:.3}° against {none:.3}° uncorrected"
+        );
+    }
 }

@@ -54,6 +54,15 @@ pub struct EstimatorConfig {
     /// standard errors in every frame (besides `gate_z` pooled): image lines barely see translation,
     /// and with the rotation's per-frame margin it walks centimetres when nothing moved.
     pub gate_z_translation: f64,
+    /// A correction that every window frame supports and that beats the old extrinsic by
+    /// `gate_z_repeat` standard errors pooled, found by the searches of `repeat_frames` consecutive
+    /// frames within `repeat_tol_deg` per rotation axis, passes the gate too. 0 frames: off.
+    /// Only corrections of at least `repeat_min_deg` on some axis: the noise of a still mount moves
+    /// the window's optimum by about 0.1–0.2°, and would pass too.
+    pub gate_z_repeat: f64,
+    pub repeat_frames: usize,
+    pub repeat_tol_deg: f64,
+    pub repeat_min_deg: f64,
     /// Points kept per window frame (evenly thinned beyond).
     pub max_points_per_frame: usize,
     /// Fewer line points than this in view, or fewer image segments: the frame is featureless.
@@ -97,6 +106,10 @@ impl Default for EstimatorConfig {
             gate_z: 8.0,
             gate_z_frame: 1.0,
             gate_z_translation: 10.0,
+            gate_z_repeat: 5.0,
+            repeat_frames: 3,
+            repeat_tol_deg: 0.3,
+            repeat_min_deg: 0.3,
             max_points_per_frame: 2000,
             min_points: 40,
             min_segments: 10,
@@ -165,6 +178,10 @@ impl EstimatorConfig {
             "gate_z" => self.gate_z = v,
             "gate_z_frame" => self.gate_z_frame = v,
             "gate_z_translation" => self.gate_z_translation = v,
+            "gate_z_repeat" => self.gate_z_repeat = v,
+            "repeat_frames" => self.repeat_frames = v as usize,
+            "repeat_tol_deg" => self.repeat_tol_deg = v,
+            "repeat_min_deg" => self.repeat_min_deg = v,
             "accept_fc" => self.accept_fc = v,
             "calibrated_fc" => self.calibrated_fc = v,
             "coarse_tau_px" => self.image.coarse_tau_px = v as f32,
@@ -334,6 +351,9 @@ pub struct Estimator {
     confidence: f64,
     stage: Stage,
     correcting: bool,
+    /// The last correction short of the pooled gate, and for how many consecutive frames the search
+    /// has found it.
+    pending: Option<(Pose, usize)>,
     image: ImageFeatures,
     local: LocalMap,
     /// `window + 1` slots: the spare receives the incoming frame, so a featureless frame never evicts a
@@ -390,6 +410,7 @@ impl Estimator {
             confidence: 0.0,
             stage: Stage::Coarse,
             correcting: false,
+            pending: None,
             cfg,
         }
     }
@@ -673,7 +694,41 @@ impl Estimator {
             } else {
                 outcome.pose
             };
-            if beats_by(&candidate, &self.accepted, z_frame) {
+            // A correction the window supports in every frame but short of `gate_z` pooled still
+            // passes when the previous frames' searches found the same one: consecutive windows
+            // agreeing on it is evidence the single window's margin does not show.
+            let (each, total, se) = window_gain(
+                window,
+                &k,
+                &candidate,
+                &self.accepted,
+                stage,
+                alpha,
+                z_frame,
+            );
+            let step = pose_delta(&(candidate * self.accepted.inverse()));
+            let qualifies = full
+                && each
+                && total > self.cfg.gate_z_repeat * se
+                && step.fixed_rows::<3>(0).amax() >= self.cfg.repeat_min_deg.to_radians();
+            let repeated = match self.pending {
+                Some((p, count)) if qualifies => {
+                    let dp = pose_delta(&(candidate * p.inverse()));
+                    let close =
+                        dp.fixed_rows::<3>(0).amax() <= self.cfg.repeat_tol_deg.to_radians();
+                    self.pending = if close {
+                        Some((candidate, count + 1))
+                    } else {
+                        Some((candidate, 1))
+                    };
+                    close && count + 1 >= self.cfg.repeat_frames
+                }
+                _ => {
+                    self.pending = qualifies.then_some((candidate, 1));
+                    false
+                }
+            };
+            if (full && each && total > z * se) || (self.cfg.repeat_frames > 0 && repeated) {
                 let after = self.searcher.neighbourhood(
                     window,
                     &k,
@@ -686,8 +741,11 @@ impl Estimator {
                     self.accepted = candidate;
                     report.updated = true;
                     published = after;
+                    self.pending = None;
                 }
             }
+        } else {
+            self.pending = None;
         }
         self.confidence = published.fraction_lower;
         self.covariance = published.covariance;
