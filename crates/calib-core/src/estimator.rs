@@ -711,24 +711,21 @@ impl Estimator {
                 && each
                 && total > self.cfg.gate_z_repeat * se
                 && step.fixed_rows::<3>(0).amax() >= self.cfg.repeat_min_deg.to_radians();
-            let repeated = match self.pending {
-                Some((p, count)) if qualifies => {
-                    let dp = pose_delta(&(candidate * p.inverse()));
-                    let close =
-                        dp.fixed_rows::<3>(0).amax() <= self.cfg.repeat_tol_deg.to_radians();
-                    self.pending = if close {
-                        Some((candidate, count + 1))
-                    } else {
-                        Some((candidate, 1))
-                    };
-                    close && count + 1 >= self.cfg.repeat_frames
+            let seen = match self.pending {
+                Some((p, count))
+                    if pose_delta(&(candidate * p.inverse()))
+                        .fixed_rows::<3>(0)
+                        .amax()
+                        <= self.cfg.repeat_tol_deg.to_radians() =>
+                {
+                    count + 1
                 }
-                _ => {
-                    self.pending = qualifies.then_some((candidate, 1));
-                    false
-                }
+                _ => 1,
             };
-            if (full && each && total > z * se) || (self.cfg.repeat_frames > 0 && repeated) {
+            self.pending = qualifies.then_some((candidate, seen));
+            let repeated =
+                self.cfg.repeat_frames > 0 && qualifies && seen >= self.cfg.repeat_frames;
+            if (full && each && total > z * se) || repeated {
                 let after = self.searcher.neighbourhood(
                     window,
                     &k,
