@@ -212,11 +212,38 @@ fn sample_point(map: &ScoreMap, proj: &Projection, p: [f32; 3]) -> f32 {
     }
 }
 
-/// Σ M(π(T·p)) over a cloud; the hot loop of the search.
+/// Σ M(π(T·p)) over a cloud; the hot loop of the search. The projections of a chunk of points are
+/// computed first, in a loop the compiler vectorises (the division included), then the map lookups
+/// and the sum, in point order as a plain loop would: written point by point, the projection's scalar
+/// arithmetic cost a third of the search.
 #[inline]
 pub fn sum_cloud(map: &ScoreMap, cloud: &PointsSoA, proj: &Projection) -> f32 {
+    const CHUNK: usize = 16;
+    let m = &proj.m;
     let mut s = 0.0f32;
-    for_each_projection(cloud, proj, |i, u, v| s += cloud.w[i] * map.sample(u, v));
+    let (mut us, mut vs) = ([0.0f32; CHUNK], [0.0f32; CHUNK]);
+    let chunks = cloud
+        .x
+        .chunks(CHUNK)
+        .zip(cloud.y.chunks(CHUNK))
+        .zip(cloud.z.chunks(CHUNK))
+        .zip(cloud.w.chunks(CHUNK));
+    for (((xs, ys), zs), ws) in chunks {
+        for ((((u, v), &x), &y), &z) in us.iter_mut().zip(vs.iter_mut()).zip(xs).zip(ys).zip(zs) {
+            let w = m[8] * x + m[9] * y + m[10] * z + m[11];
+            let inv = 1.0 / w;
+            // Behind or at the camera: no score (−1 is outside the map).
+            *u = if w > 0.1 {
+                (m[0] * x + m[1] * y + m[2] * z + m[3]) * inv
+            } else {
+                -1.0
+            };
+            *v = (m[4] * x + m[5] * y + m[6] * z + m[7]) * inv;
+        }
+        for ((&u, &v), &w) in us.iter().zip(vs.iter()).zip(ws) {
+            s += w * map.sample(u, v);
+        }
+    }
     s
 }
 
