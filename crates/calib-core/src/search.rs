@@ -74,6 +74,8 @@ pub struct SearchOutcome {
 /// Evaluates candidates over the window; owns the neighbour table and result buffers.
 pub struct Searcher {
     offsets: Vec<[i8; 6]>,
+    /// The 26 rotation-only neighbours, in the order they have in `offsets`.
+    rotation_offsets: Vec<[i8; 6]>,
     scores: Vec<f64>,
     poses: Vec<Pose>,
     fit_inv: SMatrix<f64, 28, 28>,
@@ -84,6 +86,9 @@ pub struct Searcher {
 
 /// Candidates evaluated together: the first better one within a block wins, in the fixed order.
 const BLOCK: usize = 52;
+/// The same for the 26 rotation-only neighbours: about half of them, so that a better one among the
+/// first spares scoring the rest.
+const ROT_BLOCK: usize = 14;
 
 impl Default for Searcher {
     fn default() -> Self {
@@ -108,6 +113,11 @@ impl Searcher {
         // Single-axis moves first, then pairs, …: "first better" then behaves like coordinate descent
         // before it tries diagonal moves.
         offsets.sort_by_key(|o| o.iter().filter(|&&v| v != 0).count());
+        let rotation_offsets = offsets
+            .iter()
+            .filter(|o| o[3..].iter().all(|&v| v == 0))
+            .copied()
+            .collect();
         let mut features = Vec::with_capacity(729);
         features.push(quad_features(&[0; 6]));
         features.extend(offsets.iter().map(quad_features));
@@ -120,6 +130,7 @@ impl Searcher {
         let fit_inv = a.try_inverse().unwrap_or_else(SMatrix::identity);
         Searcher {
             offsets,
+            rotation_offsets,
             scores: vec![0.0; NEIGHBOURS],
             poses: vec![Pose::identity(); NEIGHBOURS],
             fit_inv,
@@ -156,8 +167,14 @@ impl Searcher {
         stage: Stage,
         alpha: f32,
         bounds: Option<&Bounds>,
+        rotation_only: bool,
     ) {
-        let offsets = &self.offsets[range.clone()];
+        let table = if rotation_only {
+            &self.rotation_offsets
+        } else {
+            &self.offsets
+        };
+        let offsets = &table[range.clone()];
         let poses = &mut self.poses[range.clone()];
         for (p, o) in poses.iter_mut().zip(offsets) {
             *p = perturb(center, &steps.delta(o));
@@ -208,12 +225,20 @@ impl Searcher {
         let eps = 1e-7 * frames.len().max(1) as f64;
         'levels: loop {
             let mut moved = true;
+            // A zero translation step: only the 26 rotation neighbours, so that every candidate of a
+            // block is scored (the other 702 would be skipped) and the pool's threads share the work.
+            let rotation_only = steps.trans == 0.0;
+            let count = if rotation_only {
+                self.rotation_offsets.len()
+            } else {
+                NEIGHBOURS
+            };
             while moved {
                 moved = false;
                 let mut b = 0;
-                let block = BLOCK;
-                while b < NEIGHBOURS {
-                    let end = (b + block).min(NEIGHBOURS);
+                let block = if rotation_only { ROT_BLOCK } else { BLOCK };
+                while b < count {
+                    let end = (b + block).min(count);
                     self.evaluate(
                         frames,
                         k,
@@ -223,6 +248,7 @@ impl Searcher {
                         stage,
                         alpha,
                         Some(bounds),
+                        rotation_only,
                     );
                     // Frozen (NaN) neighbours cost nothing and never compare greater.
                     evaluations += (b..end).filter(|&i| !self.scores[i].is_nan()).count();
@@ -323,7 +349,17 @@ impl Searcher {
         steps: Steps,
     ) -> Neighbourhood {
         let c = Self::window_score(frames, k, center, stage, alpha);
-        self.evaluate(frames, k, center, steps, 0..NEIGHBOURS, stage, alpha, None);
+        self.evaluate(
+            frames,
+            k,
+            center,
+            steps,
+            0..NEIGHBOURS,
+            stage,
+            alpha,
+            None,
+            false,
+        );
         let evaluated = self.scores.iter().filter(|s| !s.is_nan()).count().max(1);
         let lower = self.scores.iter().filter(|&&s| s < c).count();
         let mut mask = [true; NEIGHBOURS];
