@@ -312,4 +312,28 @@ mod tests {
         let far = Projection::new(&k, &Pose::translation(0.5, 0.0, 0.0));
         assert_eq!(f.grey_share(&far, &dist2, 100, 3.0), 0.0);
     }
+
+    #[test]
+    fn sum_cloud_equals_the_point_by_point_sum() {
+        let (mut f, k) = frame_with_line();
+        // Past one chunk, with points behind the camera, beyond the image and on its border.
+        for i in 0..37 {
+            let t = i as f32;
+            f.horizontal.push_weighted(
+                [t * 0.05 - 0.9, t * 0.03 - 0.5, 10.0 - t * 0.4],
+                1.0 + t * 0.1,
+            );
+        }
+        let proj = Projection::new(&k, &Pose::identity());
+        for (cloud, map) in [
+            (&f.horizontal, &f.maps.fine[HORIZONTAL]),
+            (&f.vertical, &f.maps.coarse[VERTICAL]),
+        ] {
+            let mut naive = 0.0f32;
+            for_each_projection(cloud, &proj, |i, u, v| {
+                naive += cloud.w[i] * map.sample(u, v)
+            });
+            assert_eq!(sum_cloud(map, cloud, &proj).to_bits(), naive.to_bits());
+        }
+    }
 }

@@ -507,3 +507,125 @@ fn quad_features(o: &[i8; 6]) -> [f64; 28] {
     }
     f
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::Delta;
+
+    /// A 200 × 200 image with a horizontal line at v = 100 (the horizontal cloud's maps) and a vertical
+    /// line at u = 100 (the vertical cloud's); LiDAR points on both, at 10 m, in the camera frame.
+    fn cross() -> (WindowFrame, Intrinsics) {
+        let k = Intrinsics {
+            fx: 500.0,
+            fy: 500.0,
+            cx: 100.0,
+            cy: 100.0,
+            width: 200,
+            height: 200,
+        };
+        let mut f = WindowFrame::new(200, 200, 256);
+        let n = 200 * 200;
+        let map = |d: &dyn Fn(usize) -> f32, g: &dyn Fn(f32) -> f32| -> Vec<f32> {
+            (0..n).map(|i| g(d(i))).collect()
+        };
+        let across_h = |i: usize| ((i / 200) as f32 - 100.0).abs();
+        let across_v = |i: usize| ((i % 200) as f32 - 100.0).abs();
+        let fine = |d: f32| (-d * d / 8.0).exp();
+        let coarse = |d: f32| (-d / 12.0).exp();
+        use crate::image_features::{HORIZONTAL, VERTICAL};
+        f.maps.fine[HORIZONTAL].data = map(&across_h, &fine);
+        f.maps.fine[VERTICAL].data = map(&across_v, &fine);
+        f.maps.coarse[HORIZONTAL].data = map(&across_h, &coarse);
+        f.maps.coarse[VERTICAL].data = map(&across_v, &coarse);
+        for i in 0..40 {
+            let s = (i as f32 - 20.0) * 0.08;
+            f.horizontal.push([s, 0.0, 10.0]);
+            f.vertical.push([0.0, s, 10.0]);
+        }
+        (f, k)
+    }
+
+    fn unbounded() -> Bounds {
+        Bounds {
+            reference: Pose::identity(),
+            max_rot: 1.0,
+            max_trans: 1.0,
+            start: Pose::identity(),
+            max_update_rot: 1.0,
+        }
+    }
+
+    #[test]
+    fn the_rotation_table_is_the_rotation_neighbours_in_the_full_order() {
+        let s = Searcher::new();
+        assert_eq!(s.rotation_offsets.len(), 26);
+        assert!(s.rotation_offsets.iter().all(|o| o[3..] == [0, 0, 0]));
+        // The same relative order as in the 728: first-better picks the same neighbour either way.
+        let in_full: Vec<_> = s
+            .offsets
+            .iter()
+            .filter(|o| o[3..] == [0, 0, 0])
+            .copied()
+            .collect();
+        assert_eq!(in_full, s.rotation_offsets);
+    }
+
+    #[test]
+    fn climbs_back_to_the_lines_from_a_rotated_start() {
+        let (f, k) = cross();
+        let frames = [&f];
+        let start = perturb(
+            &Pose::identity(),
+            &Delta::new(0.01, -0.008, 0.012, 0.0, 0.0, 0.0),
+        );
+        let mut s = Searcher::new();
+        for trans in [0.0, 0.01] {
+            let out = s.climb(
+                &frames,
+                &k,
+                &start,
+                Stage::Fine,
+                0.65,
+                Steps::deg_m(0.2, trans),
+                Steps::deg_m(0.025, trans / 4.0),
+                200,
+                20_000,
+                &unbounded(),
+            );
+            assert!(out.moves > 0 && out.score > out.start_score);
+            if trans == 0.0 {
+                let d = pose_delta(&out.pose)
+                    .fixed_rows::<3>(0)
+                    .map(f64::to_degrees);
+                assert!(d.amax() < 0.05, "rotation only: ended {d:?} (deg)");
+            } else {
+                // With every point at one depth, yaw and pitch trade against sideways and vertical
+                // translation: what must come back is the alignment, not the pose.
+                let best =
+                    Searcher::window_score(&frames, &k, &Pose::identity(), Stage::Fine, 0.65);
+                assert!(out.score > 0.99 * best, "6-DoF: {} of {best}", out.score);
+            }
+        }
+    }
+
+    #[test]
+    fn f_c_is_high_on_the_lines_and_low_off_them() {
+        let (f, k) = cross();
+        let frames = [&f];
+        let mut s = Searcher::new();
+        let steps = Steps::deg_m(0.2, 0.0);
+        let on = s.neighbourhood(&frames, &k, &Pose::identity(), Stage::Fine, 0.65, steps);
+        let off_pose = perturb(
+            &Pose::identity(),
+            &Delta::new(0.0, 0.01, 0.0, 0.0, 0.0, 0.0),
+        );
+        let off = s.neighbourhood(&frames, &k, &off_pose, Stage::Fine, 0.65, steps);
+        assert_eq!(on.fraction_lower, 1.0);
+        assert!(
+            off.fraction_lower < 0.9,
+            "F_c 0.57° off: {}",
+            off.fraction_lower
+        );
+    }
+}
