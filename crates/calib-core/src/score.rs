@@ -214,8 +214,8 @@ fn sample_point(map: &ScoreMap, proj: &Projection, p: [f32; 3]) -> f32 {
 
 /// Σ M(π(T·p)) over a cloud; the hot loop of the search. The projections of a chunk of points are
 /// computed first, in a loop the compiler vectorises (the division included), then the map lookups
-/// and the sum, in point order as a plain loop would: written point by point, the projection's scalar
-/// arithmetic cost a third of the search.
+/// and the sum, in point order as a plain loop would (so the result is bit for bit the same): written
+/// point by point, with the projection's scalar arithmetic, the same sums took 25–30 % longer.
 #[inline]
 pub fn sum_cloud(map: &ScoreMap, cloud: &PointsSoA, proj: &Projection) -> f32 {
     const CHUNK: usize = 16;
