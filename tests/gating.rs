@@ -86,6 +86,6 @@ fn kitti_drift_run_publishes_changes_that_help() {
     let drift = Drift::paper(1, n as u64);
     let r = run(&src, &drift, n);
     // Measured: 20 of 23 changes, the worst +0.30° (with the newest-frame path and the refinement,
-    // which publish about twice as many changes; over twelve seeds 237 of 259, the worst +1.39°).
+    // which publish about twice as many changes; over twelve seeds 235 of 254, the worst +0.30°).
     assert_changes_help("KITTI paper protocol seed 1", &r, 0.8, 0.4);
 }
