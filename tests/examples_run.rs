@@ -107,3 +107,61 @@ fn fusion_subscriber_gets_the_current_extrinsic_from_a_running_daemon() {
         .unwrap_or_else(|| panic!("unparsable {line}"));
     assert!((z - 10.0).abs() < 0.5, "{line}");
 }
+
+/// The synthetic street's exact truth: every window's optimum within a grid step or so of it, and
+/// the whole recording's best translation within 2 cm on x and z. y is looser: at the street's
+/// depths (about 9 m) 4 cm of y looks like 0.25° of pitch, and only the spread of depths tells them
+/// apart.
+#[test]
+fn scene_optimum_sits_at_the_synthetic_truth() {
+    let text = run_example("scene_optimum", &[OsStr::new("synthetic"), OsStr::new("8")]);
+    let windows = text
+        .lines()
+        .filter(|l| l.starts_with("window ending"))
+        .count();
+    assert_eq!(windows, 6, "{text}");
+    for stage in ["coarse", "fine"] {
+        let line = text
+            .lines()
+            .find(|l| l.starts_with(&format!("{stage} map, per-window optimum")))
+            .unwrap_or_else(|| panic!("no {stage} summary\n{text}"));
+        let mean: f64 = line
+            .split("mean |offset| ")
+            .nth(1)
+            .and_then(|s| s.split('°').next())
+            .and_then(|s| s.parse().ok())
+            .unwrap_or_else(|| panic!("unparsable {line}"));
+        assert!(mean <= 0.1, "{line}");
+    }
+    let fine = text
+        .split("fine map, whole recording")
+        .nth(1)
+        .expect("fine profile");
+    for (axis, tol_cm) in [("tx", 2.0), ("ty", 4.0), ("tz", 2.0)] {
+        let line = fine
+            .lines()
+            .find(|l| l.trim_start().starts_with(&format!("{axis}:")))
+            .unwrap_or_else(|| panic!("no {axis} row\n{text}"));
+        let peak: f64 = line
+            .split("peak at ")
+            .nth(1)
+            .and_then(|s| s.split(" cm").next())
+            .and_then(|s| s.parse().ok())
+            .unwrap_or_else(|| panic!("unparsable {line}"));
+        assert!(peak.abs() <= tol_cm, "{axis} peaks at {peak} cm: {line}");
+    }
+}
+
+#[test]
+fn scene_optimum_runs_on_kitti() {
+    let drive = kitti_drive();
+    let text = run_example("scene_optimum", &[drive.as_os_str(), OsStr::new("4")]);
+    assert_eq!(
+        text.lines()
+            .filter(|l| l.starts_with("window ending"))
+            .count(),
+        2,
+        "{text}"
+    );
+    assert!(text.contains("fine map, whole recording"), "{text}");
+}
