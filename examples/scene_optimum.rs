@@ -77,16 +77,16 @@ fn main() -> Result<()> {
         .iter()
         .position(|(o, _)| *o == [0, 0, 0])
         .expect("the grid holds its centre");
+    // One row of rotations per translation offset, rows in order of axis then offset.
     let mut profile = Vec::new();
     for axis in 0..3 {
         for k in -TRANS_HALF..=TRANS_HALF {
             let mut tr = [0.0; 3];
             tr[axis] = k as f64 * TRANS_STEP_M;
-            for (o, p) in rotation_grid(&t, PROFILE_HALF, tr) {
-                profile.push(((axis, k, o), p));
-            }
+            profile.extend(rotation_grid(&t, PROFILE_HALF, tr));
         }
     }
+    let row_len = profile.len() / (3 * (2 * TRANS_HALF as usize + 1));
     let mut profile_sum = vec![[0.0f64; 2]; profile.len()];
     let mut distance_sum = [[0.0f64; 3]; 2];
     let mut windows = 0usize;
@@ -152,19 +152,15 @@ fn main() -> Result<()> {
             stage.name(),
             PROFILE_HALF as f64 * ROT_STEP_DEG
         );
-        for (axis, name) in ["tx", "ty", "tz"].iter().enumerate() {
-            let row: Vec<(f64, [i32; 3])> = (-TRANS_HALF..=TRANS_HALF)
-                .map(|k| {
-                    let (i, s) = argmax(profile.iter().zip(&profile_sum).map(|((key, _), s)| {
-                        if key.0 == axis && key.1 == k {
-                            s[si]
-                        } else {
-                            f64::NEG_INFINITY
-                        }
-                    }));
-                    (s, profile[i].0.2)
-                })
-                .collect();
+        let rows: Vec<(f64, [i32; 3])> = profile
+            .chunks(row_len)
+            .zip(profile_sum.chunks(row_len))
+            .map(|(poses, sums)| {
+                let (i, s) = argmax(sums.iter().map(|s| s[si]));
+                (s, poses[i].0)
+            })
+            .collect();
+        for (name, row) in ["tx", "ty", "tz"].iter().zip(rows.chunks(rows.len() / 3)) {
             let (peak, top) = argmax(row.iter().map(|r| r.0));
             let cells: Vec<String> = row.iter().map(|r| format!("{:.4}", r.0 / top)).collect();
             let o = row[peak].1;

@@ -125,12 +125,7 @@ fn scene_optimum_sits_at_the_synthetic_truth() {
             .lines()
             .find(|l| l.starts_with(&format!("{stage} map, per-window optimum")))
             .unwrap_or_else(|| panic!("no {stage} summary\n{text}"));
-        let mean: f64 = line
-            .split("mean |offset| ")
-            .nth(1)
-            .and_then(|s| s.split('°').next())
-            .and_then(|s| s.parse().ok())
-            .unwrap_or_else(|| panic!("unparsable {line}"));
+        let mean = number_between(line, "mean |offset| ", "°");
         assert!(mean <= 0.1, "{line}");
     }
     let fine = text
@@ -142,14 +137,18 @@ fn scene_optimum_sits_at_the_synthetic_truth() {
             .lines()
             .find(|l| l.trim_start().starts_with(&format!("{axis}:")))
             .unwrap_or_else(|| panic!("no {axis} row\n{text}"));
-        let peak: f64 = line
-            .split("peak at ")
-            .nth(1)
-            .and_then(|s| s.split(" cm").next())
-            .and_then(|s| s.parse().ok())
-            .unwrap_or_else(|| panic!("unparsable {line}"));
+        let peak = number_between(line, "peak at ", " cm");
         assert!(peak.abs() <= tol_cm, "{axis} peaks at {peak} cm: {line}");
     }
+}
+
+/// The number in `line` between the first `start` and the `end` after it.
+fn number_between(line: &str, start: &str, end: &str) -> f64 {
+    line.split(start)
+        .nth(1)
+        .and_then(|s| s.split(end).next())
+        .and_then(|s| s.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no number between {start:?} and {end:?} in {line:?}"))
 }
 
 #[test]
