@@ -31,6 +31,8 @@ fn synthetic_run_writes_the_report_contract_and_plots() {
         "3",
         "--frames",
         "6",
+        "--skip",
+        "0",
         "--out",
         out,
     ]);
@@ -60,12 +62,65 @@ fn synthetic_run_writes_the_report_contract_and_plots() {
         assert!(f["update_ms"].as_f64().is_some_and(|t| t > 0.0));
     }
     assert!(report["summary"]["rot_mean_deg"].is_number());
+    assert_update_sources_add_up(frames, &report["summary"]);
     for png in ["error.png", "overlay_0000.png", "overlay_0005.png"] {
         let bytes = std::fs::read(out_dir.join(png)).unwrap_or_else(|_| panic!("{png} missing"));
         assert_eq!(&bytes[..4], b"\x89PNG", "{png} is not a PNG");
     }
     assert!(out_dir.join("drift.json").is_file());
     assert!(String::from_utf8_lossy(&o.stdout).contains("rotation mean, per axis"));
+}
+
+/// Every change names the test that published it and what it replaced, a held frame names neither,
+/// and the summary's per-source counts and means are those of the frames (all counted: `--skip 0`).
+fn assert_update_sources_add_up(frames: &[serde_json::Value], summary: &serde_json::Value) {
+    let names = ["window", "repeated", "newest-frame", "refinement"];
+    let mut expect = std::collections::BTreeMap::<&str, (u64, u64, f64, f64)>::new();
+    for f in frames {
+        let updated = f["updated"].as_bool().expect("updated flag");
+        if !updated {
+            assert!(
+                f["update"].is_null() && f["replaced_rot_err_mean_deg"].is_null(),
+                "{f}"
+            );
+            continue;
+        }
+        let src = f["update"].as_str().expect("a change names its source");
+        assert!(names.contains(&src), "unknown source {src}");
+        let replaced = f["replaced_rot_err_mean_deg"]
+            .as_f64()
+            .expect("replaced error");
+        let e: Vec<f64> = f["rot_err_deg"]
+            .as_array()
+            .expect("rot_err_deg")
+            .iter()
+            .map(|v| v.as_f64().expect("number"))
+            .collect();
+        let new = e.iter().map(|v| v.abs()).sum::<f64>() / 3.0;
+        let s = expect.entry(src).or_default();
+        s.0 += 1;
+        s.1 += u64::from(new > replaced);
+        s.2 += replaced;
+        s.3 += new;
+    }
+    assert!(
+        !expect.is_empty(),
+        "the drifted start must be corrected in six frames"
+    );
+    let by = summary["updates_by_source"]
+        .as_object()
+        .expect("updates_by_source");
+    assert_eq!(by.len(), expect.len(), "{by:?}");
+    for (src, (n, worse, replaced, new)) in expect {
+        let s = &by[src];
+        assert_eq!(s["count"].as_u64(), Some(n), "{src}");
+        assert_eq!(s["worse"].as_u64(), Some(worse), "{src}");
+        let close = |key: &str, v: f64| (s[key].as_f64().expect(key) - v / n as f64).abs() < 1e-9;
+        assert!(
+            close("replaced_rot_mean_deg", replaced) && close("new_rot_mean_deg", new),
+            "{src}: {s}"
+        );
+    }
 }
 
 #[test]

@@ -6,7 +6,7 @@ pub mod procs;
 use std::path::{Path, PathBuf};
 
 use calib_core::geometry::{Pose, PoseError};
-use calib_core::{CalibrationState, Estimator, EstimatorConfig, ScanView};
+use calib_core::{CalibrationState, Estimator, EstimatorConfig, ScanView, UpdateSource};
 use calib_datasets::{Drift, FrameSource, apply_drift};
 
 /// What one run produced, frame by frame.
@@ -16,6 +16,8 @@ pub struct Run {
     pub states: Vec<CalibrationState>,
     pub published: Vec<Pose>,
     pub truths: Vec<Pose>,
+    /// The test that published each frame's change, if any.
+    pub sources: Vec<Option<UpdateSource>>,
 }
 
 /// Run the estimator over `frames` frames of `source` (looping), the mount drifting by `drift`.
@@ -28,6 +30,7 @@ pub fn run(source: &FrameSource, drift: &Drift, frames: usize) -> Run {
         states: vec![],
         published: vec![],
         truths: vec![],
+        sources: vec![],
     };
     for f in 0..frames {
         let mut fr = source.load(f % source.len()).expect("frame loads");
@@ -47,6 +50,7 @@ pub fn run(source: &FrameSource, drift: &Drift, frames: usize) -> Run {
         out.states.push(r.state);
         out.published.push(r.extrinsic);
         out.truths.push(truth);
+        out.sources.push(r.update);
     }
     out
 }

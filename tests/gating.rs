@@ -8,7 +8,7 @@
 //! they replaced; the worst was 1.16° worse (seed 4, the one seed that ends worse than 0.52°). The
 //! bounds asserted here hold on the runs below with a margin.
 
-use calib_core::PoseError;
+use calib_core::{PoseError, UpdateSource};
 use calib_datasets::{Drift, FrameSource};
 use calib_system_tests::{Run, kitti_drive, mean_axis_deg, run};
 
@@ -29,6 +29,41 @@ fn changes(r: &Run) -> Vec<(usize, f64, f64, f64, f64)> {
             )
         })
         .collect()
+}
+
+/// Per publishing test: its changes' mean geodesic error before and after, in degrees. The three that
+/// correct a detected miscalibration must each bring the extrinsic nearer the truth on average; the
+/// refinement, which follows the score between corrections, may lose up to `refine_slack_deg` (on
+/// KITTI it carries the scene's own offset: seed 1 measured 0.499° → 0.499° over 12 changes; over
+/// protocol seeds 1–12 per-axis 0.249° → 0.223°, 38 of 114 changes worse).
+fn assert_each_source_helps(name: &str, r: &Run, refine_slack_deg: f64) {
+    for src in UpdateSource::ALL {
+        let ch: Vec<_> = changes(r)
+            .into_iter()
+            .filter(|&(k, ..)| r.sources[k] == Some(src))
+            .collect();
+        if ch.is_empty() {
+            continue;
+        }
+        let n = ch.len() as f64;
+        let new = ch.iter().map(|c| c.1).sum::<f64>() / n;
+        let old = ch.iter().map(|c| c.2).sum::<f64>() / n;
+        eprintln!(
+            "{name}: {} changes by {}: {old:.3}° -> {new:.3}°",
+            ch.len(),
+            src.name()
+        );
+        let slack = if src == UpdateSource::Refinement {
+            refine_slack_deg
+        } else {
+            0.0
+        };
+        assert!(
+            new < old + slack,
+            "{name}: changes by {} do not help: {ch:?}",
+            src.name()
+        );
+    }
 }
 
 /// At least `share` of the changes are no more than 0.1° / 2 cm worse than what they replace, none is
@@ -76,6 +111,7 @@ fn synthetic_drift_runs_publish_changes_that_help() {
         let drift = Drift::paper(seed, 40);
         let r = run(&src, &drift, 40);
         assert_changes_help(&format!("synthetic seed {seed}"), &r, 0.7, 0.5);
+        assert_each_source_helps(&format!("synthetic seed {seed}"), &r, 0.0);
     }
 }
 
@@ -88,4 +124,5 @@ fn kitti_drift_run_publishes_changes_that_help() {
     // Measured: 20 of 23 changes, the worst +0.30° (with the newest-frame path and the refinement,
     // which publish about twice as many changes; over twelve seeds 235 of 254, the worst +0.30°).
     assert_changes_help("KITTI paper protocol seed 1", &r, 0.8, 0.4);
+    assert_each_source_helps("KITTI paper protocol seed 1", &r, 0.05);
 }

@@ -324,6 +324,40 @@ impl CalibrationState {
     }
 }
 
+/// Which test published a frame's new extrinsic. Operators (and the evaluator) use it to see which
+/// path moves the calibration, and how far each one's changes can be trusted.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum UpdateSource {
+    /// The window search's result beat the published extrinsic in every frame of the window and by
+    /// `gate_z` standard errors pooled.
+    Window,
+    /// The same correction, short of `gate_z` pooled, found by `repeat_frames` consecutive windows.
+    Repeated,
+    /// The newest frame alone preferred a shifted extrinsic that the window's older frames object
+    /// to: a mount shift caught on the frame it happened.
+    NewestFrame,
+    /// The rotation-only refinement over the frames since the last correction.
+    Refinement,
+}
+
+impl UpdateSource {
+    pub const ALL: [UpdateSource; 4] = [
+        UpdateSource::Window,
+        UpdateSource::Repeated,
+        UpdateSource::NewestFrame,
+        UpdateSource::Refinement,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            UpdateSource::Window => "window",
+            UpdateSource::Repeated => "repeated",
+            UpdateSource::NewestFrame => "newest-frame",
+            UpdateSource::Refinement => "refinement",
+        }
+    }
+}
+
 /// Local-map status of a frame.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum LocalMapStatus {
@@ -355,8 +389,8 @@ pub struct FrameReport {
     pub state: CalibrationState,
     /// The extrinsic to publish after this frame (`T_cam_lidar`).
     pub extrinsic: Pose,
-    /// Whether this frame produced a new extrinsic (passed the gate).
-    pub updated: bool,
+    /// The test that published a new extrinsic on this frame; `None` when the extrinsic was held.
+    pub update: Option<UpdateSource>,
     /// F_c of the published extrinsic over the window.
     pub confidence: f64,
     /// F_c of the previously published extrinsic, before this frame's search.
@@ -647,7 +681,7 @@ impl Estimator {
             seq,
             state: CalibrationState::Featureless,
             extrinsic: self.accepted,
-            updated: false,
+            update: None,
             confidence: self.confidence,
             confidence_before: self.confidence,
             covariance: self.covariance,
@@ -816,7 +850,8 @@ impl Estimator {
             self.pending = qualifies.then_some((candidate, seen));
             let repeated =
                 self.cfg.repeat_frames > 0 && qualifies && seen >= self.cfg.repeat_frames;
-            if (full && each && total > z * se) || repeated {
+            let pooled = full && each && total > z * se;
+            if pooled || repeated {
                 let after = self.searcher.neighbourhood(
                     window,
                     &k,
@@ -827,7 +862,11 @@ impl Estimator {
                 );
                 if after.fraction_lower >= self.cfg.accept_fc {
                     self.accepted = candidate;
-                    report.updated = true;
+                    report.update = Some(if pooled {
+                        UpdateSource::Window
+                    } else {
+                        UpdateSource::Repeated
+                    });
                     published = after;
                     self.pending = None;
                     self.epoch = window.len();
@@ -836,7 +875,7 @@ impl Estimator {
         } else {
             self.pending = None;
         }
-        if !report.updated && self.cfg.step_z > 0.0 && n > 1 {
+        if report.update.is_none() && self.cfg.step_z > 0.0 && n > 1 {
             let newest = &kept[m - 1..];
             let older = &window[..n - 1];
             if let Some(shifted) =
@@ -851,7 +890,7 @@ impl Estimator {
                     self.cfg.detection_steps,
                 );
                 self.accepted = shifted;
-                report.updated = true;
+                report.update = Some(UpdateSource::NewestFrame);
                 published = after;
                 self.pending = None;
                 self.epoch = 1;
@@ -860,7 +899,10 @@ impl Estimator {
             }
         }
         let epoch = self.epoch.min(m);
-        if !report.updated && self.cfg.refine_frames > 0 && epoch >= self.cfg.refine_min_frames {
+        if report.update.is_none()
+            && self.cfg.refine_frames > 0
+            && epoch >= self.cfg.refine_min_frames
+        {
             let long = &kept[m - epoch..];
             if let Some(refined) = refine(&mut self.searcher, &self.cfg, long, window, &k, &bounds)
             {
@@ -873,14 +915,14 @@ impl Estimator {
                     self.cfg.detection_steps,
                 );
                 self.accepted = refined;
-                report.updated = true;
+                report.update = Some(UpdateSource::Refinement);
                 published = after;
             }
         }
         self.confidence = published.fraction_lower;
         self.covariance = published.covariance;
         let calibrated_now = self.confidence >= self.cfg.calibrated_fc;
-        report.state = if self.correcting && report.updated && calibrated_now {
+        report.state = if self.correcting && report.update.is_some() && calibrated_now {
             self.correcting = false;
             CalibrationState::Converged
         } else if self.correcting && calibrated_now {

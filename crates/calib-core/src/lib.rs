@@ -17,7 +17,7 @@ pub mod search;
 
 pub use estimator::{
     CalibrationState, Estimator, EstimatorConfig, FrameReport, LocalMapStatus, Prepared, SetError,
-    UnknownKey, UpdateError,
+    UnknownKey, UpdateError, UpdateSource,
 };
 pub use geometry::{Intrinsics, Pose, PoseError};
 pub use image_features::{ImageView, PixelFormat};

@@ -189,7 +189,7 @@ fn featureless_frames_publish_nothing_and_say_why() {
         .update(&view, &ScanView { points: &f.scan }, 0.0, 0)
         .expect("valid input");
     assert_eq!(r.state, calib_core::CalibrationState::Featureless);
-    assert!(!r.updated);
+    assert!(r.update.is_none());
     // A real image with a scan of a smooth sphere: no depth discontinuity anywhere.
     let sphere: Vec<[f32; 4]> = (0..64)
         .flat_map(|ring| (0..1800).map(move |c| (ring, c)))

@@ -115,6 +115,7 @@ fn run(args: Args) -> Result<()> {
         k.height,
         drift.events.len()
     );
+    let mut held = t_calib;
     for f in 0..total {
         let j = range.start + f % range.len();
         let mut frame = source.load(j)?;
@@ -133,6 +134,9 @@ fn run(args: Args) -> Result<()> {
             )
             .map_err(|e| anyhow::anyhow!("frame {f} ({}): {e}", frame.source))?;
         let update_ms = t0.elapsed().as_secs_f64() * 1e3;
+        // What holding the previous estimate would have given on this frame: the yardstick of a change.
+        let replaced = PoseError::between(&held, &truth).mean_axis_deg();
+        held = rep.extrinsic;
         let err = PoseError::between(&rep.extrinsic, &truth);
         let before = PoseError::between(&t_calib, &truth);
         eprintln!(
@@ -168,7 +172,9 @@ fn run(args: Args) -> Result<()> {
             confidence: rep.confidence,
             state: rep.state.name().to_string(),
             stage: rep.stage.name().to_string(),
-            updated: rep.updated,
+            updated: rep.update.is_some(),
+            update: rep.update.map(|u| u.name().to_string()),
+            replaced_rot_err_mean_deg: rep.update.map(|_| replaced),
             update_ms,
             rot_err_deg: err.rot_deg.to_vec(),
             rot_err_angle_deg: err.angle_deg,

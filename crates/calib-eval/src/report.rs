@@ -16,6 +16,12 @@ pub struct FrameRecord {
     pub state: String,
     pub stage: String,
     pub updated: bool,
+    /// The test that published the change (`window`, `repeated`, `newest-frame`, `refinement`), or
+    /// null when the estimate was held.
+    pub update: Option<String>,
+    /// On a change: the mean per-axis rotation error (degrees) the replaced estimate has against this
+    /// frame's truth, i.e. what holding it would have given.
+    pub replaced_rot_err_mean_deg: Option<f64>,
     pub update_ms: f64,
     /// Rotation error about the camera x, y, z axes (degrees): rotation vector of `T_est · T_true⁻¹`.
     pub rot_err_deg: Vec<f64>,
@@ -58,7 +64,20 @@ pub struct Summary {
     pub update_ms_p99: f64,
     pub update_ms_max: f64,
     pub updates_published: usize,
+    /// Per publishing test, over the counted frames: how often it published and what its changes did.
+    pub updates_by_source: std::collections::BTreeMap<String, SourceSummary>,
     pub states: std::collections::BTreeMap<String, usize>,
+}
+
+/// What one publishing test's changes did, over the counted frames.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct SourceSummary {
+    pub count: usize,
+    /// Changes whose new estimate has a larger mean per-axis rotation error than the one replaced.
+    pub worse: usize,
+    /// Mean per-axis rotation error (degrees) of the replaced estimates and of the new ones.
+    pub replaced_rot_mean_deg: f64,
+    pub new_rot_mean_deg: f64,
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -82,6 +101,21 @@ impl Summary {
         let angle = |v: &[f64]| norm(v);
         let mut times: Vec<f64> = records.iter().map(|r| r.update_ms).collect();
         times.sort_by(f64::total_cmp);
+        let mut by_source = std::collections::BTreeMap::<String, SourceSummary>::new();
+        for r in &counted {
+            if let (Some(src), Some(replaced)) = (&r.update, r.replaced_rot_err_mean_deg) {
+                let new = axis_mean(&r.rot_err_deg);
+                let s = by_source.entry(src.clone()).or_default();
+                s.count += 1;
+                s.worse += usize::from(new > replaced);
+                s.replaced_rot_mean_deg += replaced;
+                s.new_rot_mean_deg += new;
+            }
+        }
+        for s in by_source.values_mut() {
+            s.replaced_rot_mean_deg /= s.count as f64;
+            s.new_rot_mean_deg /= s.count as f64;
+        }
         let mut states = std::collections::BTreeMap::new();
         for r in records {
             *states.entry(r.state.clone()).or_insert(0) += 1;
@@ -131,6 +165,7 @@ impl Summary {
             update_ms_p99: percentile(&times, 0.99),
             update_ms_max: times.last().copied().unwrap_or(f64::NAN),
             updates_published: records.iter().filter(|r| r.updated).count(),
+            updates_by_source: by_source,
             states,
         }
     }
@@ -184,6 +219,13 @@ impl Summary {
             "  updates published: {}   states: {:?}",
             self.updates_published, self.states
         )?;
+        for (name, s) in &self.updates_by_source {
+            writeln!(
+                w,
+                "    {name:<13} {:>4} changes, {:>3} worse; mean error {:.3} -> {:.3} deg",
+                s.count, s.worse, s.replaced_rot_mean_deg, s.new_rot_mean_deg
+            )?;
+        }
         Ok(())
     }
 }

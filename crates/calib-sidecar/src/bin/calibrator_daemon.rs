@@ -601,7 +601,7 @@ fn worker_loop(
                         window.pop_front();
                     }
                 }
-                if rep.updated {
+                if rep.update.is_some() {
                     accepted += 1;
                 }
                 let m = &mut out.msg;
@@ -641,11 +641,11 @@ fn worker_loop(
                     seq = sh.sequence,
                     state = rep.state.name(),
                     confidence = format!("{:.2}", rep.confidence),
-                    updated = rep.updated,
+                    update = rep.update.map_or("none", |u| u.name()),
                     update_ms = format!("{:.1}", us(sh.publish_stamp_ns, t_pub) as f64 / 1e3),
                     "frame"
                 );
-                if rep.updated {
+                if rep.update.is_some() {
                     let s = PersistedState {
                         t_cam_lidar: pose_to_row_major(&rep.extrinsic),
                         confidence: rep.confidence,
