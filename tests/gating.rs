@@ -35,7 +35,7 @@ fn changes(r: &Run) -> Vec<(usize, f64, f64, f64, f64)> {
 /// correct a detected miscalibration must each bring the extrinsic nearer the truth on average; the
 /// refinement, which follows the score between corrections, may lose up to `refine_slack_deg` (on
 /// KITTI it carries the scene's own offset: seed 1 measured 0.499° → 0.499° over 12 changes; over
-/// protocol seeds 1–12 per-axis 0.249° → 0.223°, 38 of 114 changes worse).
+/// protocol seeds 1–12 per-axis 0.236° → 0.214°, 38 of 113 changes worse).
 fn assert_each_source_helps(name: &str, r: &Run, refine_slack_deg: f64) {
     for src in UpdateSource::ALL {
         let ch: Vec<_> = changes(r)

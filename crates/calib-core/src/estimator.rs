@@ -74,7 +74,10 @@ pub struct EstimatorConfig {
     pub max_scan_points: usize,
     /// A larger gap between scans (seconds), or time going backwards, resets the local map.
     pub max_gap_s: f64,
-    /// The search never leaves this neighbourhood of the initial extrinsic.
+    /// The search never leaves this neighbourhood of the initial extrinsic (per rotation axis, and
+    /// the translation's norm). It must hold the drift the system is asked to follow: the paper's
+    /// protocol piles up to 6° on one axis over its 108 frames; at 5° the bound held 5 of 24 seeds
+    /// back (seed 22 at 0.54° mean error, 0.31° at 8°).
     pub max_offset_deg: f64,
     pub max_offset_m: f64,
     /// One update moves each rotation axis by at most this much (degrees): far from the current
@@ -150,7 +153,7 @@ impl Default for EstimatorConfig {
             min_segments: 10,
             max_scan_points: 300_000,
             max_gap_s: 0.5,
-            max_offset_deg: 5.0,
+            max_offset_deg: 8.0,
             max_offset_m: 0.25,
             max_update_deg: 1.25,
             refine_frames: 8,
@@ -252,6 +255,8 @@ impl EstimatorConfig {
             "max_moves" => self.max_moves = v as usize,
             "max_evaluations" => self.max_evaluations = v as usize,
             "max_update_deg" => self.max_update_deg = v,
+            "max_offset_deg" => self.max_offset_deg = v,
+            "max_offset_m" => self.max_offset_m = v,
             "refine_frames" => self.refine_frames = v as usize,
             "refine_min_frames" => self.refine_min_frames = v as usize,
             "refine_z" => self.refine_z = v,
