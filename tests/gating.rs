@@ -37,9 +37,11 @@ fn changes(r: &Run) -> Vec<(usize, f64, f64, f64, f64)> {
 /// KITTI it carries the scene's own offset: seed 1 measured 0.499° → 0.499° over 12 changes; over
 /// protocol seeds 1–12 per-axis 0.236° → 0.214°, 38 of 113 changes worse).
 fn assert_each_source_helps(name: &str, r: &Run, refine_slack_deg: f64) {
+    let all = changes(r);
     for src in UpdateSource::ALL {
-        let ch: Vec<_> = changes(r)
-            .into_iter()
+        let ch: Vec<_> = all
+            .iter()
+            .copied()
             .filter(|&(k, ..)| r.sources[k] == Some(src))
             .collect();
         if ch.is_empty() {

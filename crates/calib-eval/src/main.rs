@@ -134,8 +134,10 @@ fn run(args: Args) -> Result<()> {
             )
             .map_err(|e| anyhow::anyhow!("frame {f} ({}): {e}", frame.source))?;
         let update_ms = t0.elapsed().as_secs_f64() * 1e3;
-        // What holding the previous estimate would have given on this frame: the yardstick of a change.
-        let replaced = PoseError::between(&held, &truth).mean_axis_deg();
+        // On a change, what holding the previous estimate would have given on this frame: its yardstick.
+        let replaced = rep
+            .update
+            .map(|_| PoseError::between(&held, &truth).mean_axis_deg());
         held = rep.extrinsic;
         let err = PoseError::between(&rep.extrinsic, &truth);
         let before = PoseError::between(&t_calib, &truth);
@@ -174,7 +176,7 @@ fn run(args: Args) -> Result<()> {
             stage: rep.stage.name().to_string(),
             updated: rep.update.is_some(),
             update: rep.update.map(|u| u.name().to_string()),
-            replaced_rot_err_mean_deg: rep.update.map(|_| replaced),
+            replaced_rot_err_mean_deg: replaced,
             update_ms,
             rot_err_deg: err.rot_deg.to_vec(),
             rot_err_angle_deg: err.angle_deg,
