@@ -63,6 +63,10 @@ fn synthetic_run_writes_the_report_contract_and_plots() {
     }
     assert!(report["summary"]["rot_mean_deg"].is_number());
     assert_update_sources_add_up(frames, &report["summary"]);
+    let drift: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out_dir.join("drift.json")).expect("drift.json"))
+            .expect("valid drift JSON");
+    assert_events_add_up(frames, &report["summary"], &drift);
     for png in ["error.png", "overlay_0000.png", "overlay_0005.png"] {
         let bytes = std::fs::read(out_dir.join(png)).unwrap_or_else(|_| panic!("{png} missing"));
         assert_eq!(&bytes[..4], b"\x89PNG", "{png} is not a PNG");
@@ -121,6 +125,65 @@ fn assert_update_sources_add_up(frames: &[serde_json::Value], summary: &serde_js
             "{src}: {s}"
         );
     }
+}
+
+/// The summary's drift events are drift.json's, each with the first change at or after it (from
+/// the frames' `updated` flags) and its frames' mean error.
+fn assert_events_add_up(
+    frames: &[serde_json::Value],
+    summary: &serde_json::Value,
+    drift: &serde_json::Value,
+) {
+    let starts: Vec<u64> = drift["events"]
+        .as_array()
+        .expect("drift events")
+        .iter()
+        .map(|e| e["frame"].as_u64().expect("event frame"))
+        .filter(|&f| (f as usize) < frames.len())
+        .collect();
+    let events = summary["events"].as_array().expect("summary events");
+    assert_eq!(events.len(), starts.len(), "{events:?}");
+    let mut grouped = 0;
+    for (i, (e, &start)) in events.iter().zip(&starts).enumerate() {
+        assert_eq!(e["frame"].as_u64(), Some(start));
+        let end = starts.get(i + 1).map_or(frames.len(), |&f| f as usize);
+        let span = &frames[start as usize..end];
+        let first = span
+            .iter()
+            .position(|f| f["updated"].as_bool() == Some(true));
+        assert_eq!(
+            e["frames_to_change"].as_u64(),
+            first.map(|d| d as u64),
+            "{e}"
+        );
+        let mean = span
+            .iter()
+            .map(|f| {
+                let r = f["rot_err_deg"].as_array().expect("rot_err_deg");
+                r.iter()
+                    .map(|v| v.as_f64().expect("number").abs())
+                    .sum::<f64>()
+                    / 3.0
+            })
+            .sum::<f64>()
+            / span.len() as f64;
+        assert!(
+            (e["rot_mean_deg"].as_f64().expect("mean") - mean).abs() < 1e-9,
+            "{e}"
+        );
+        grouped += 1;
+    }
+    let by = summary["events_by_reaction"]
+        .as_object()
+        .expect("events_by_reaction");
+    let counted: u64 = by
+        .values()
+        .map(|g| g["events"].as_u64().expect("events"))
+        .sum();
+    assert_eq!(
+        counted, grouped,
+        "all events are counted with --skip 0: {by:?}"
+    );
 }
 
 #[test]

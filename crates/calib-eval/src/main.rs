@@ -189,8 +189,9 @@ fn run(args: Args) -> Result<()> {
             segments: rep.image.segments_kept,
         });
     }
-    let summary = Summary::compute(&records, args.skip);
     let events: Vec<u64> = drift.events.iter().map(|e| e.0).collect();
+    let event_frames: Vec<usize> = events.iter().map(|&f| f as usize).collect();
+    let summary = Summary::compute(&records, args.skip, &event_frames);
     let report = Report {
         frames: records,
         summary,

@@ -67,6 +67,33 @@ pub struct Summary {
     /// Per publishing test, over the counted frames: how often it published and what its changes did.
     pub updates_by_source: std::collections::BTreeMap<String, SourceSummary>,
     pub states: std::collections::BTreeMap<String, usize>,
+    /// Every drift event of the run: how soon a change followed it and the error until the next.
+    pub events: Vec<EventSummary>,
+    /// The counted events (frame `>= skip`) grouped by how soon a change followed: `"0"` (on the
+    /// event's own frame), `"1"`, `"2"`, `"3+"`, `"none"` (not before the next event).
+    pub events_by_reaction: std::collections::BTreeMap<String, ReactionSummary>,
+}
+
+/// One drift event and the frames it governs (up to the next event or the end of the run).
+#[derive(Clone, Debug, Serialize)]
+pub struct EventSummary {
+    pub frame: usize,
+    /// Frames from the event to the first published change (0: the event's own frame), or null when
+    /// none came before the next event.
+    pub frames_to_change: Option<usize>,
+    pub frames: usize,
+    /// Mean and max over the event's frames and axes of |per-axis rotation error| (degrees).
+    pub rot_mean_deg: f64,
+    pub rot_max_deg: f64,
+}
+
+/// Counted events that a change followed equally soon.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct ReactionSummary {
+    pub events: usize,
+    pub frames: usize,
+    /// Mean per-axis rotation error over all their frames (degrees).
+    pub rot_mean_deg: f64,
 }
 
 /// What one publishing test's changes did, over the counted frames.
@@ -89,8 +116,44 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[rank - 1]
 }
 
+/// Per event, from the records (ordered by frame): the first change at or after it and its errors.
+fn event_summaries(records: &[FrameRecord], events: &[usize]) -> Vec<EventSummary> {
+    fn axis(r: &FrameRecord) -> impl Iterator<Item = f64> + '_ {
+        r.rot_err_deg.iter().map(|x| x.abs())
+    }
+    events
+        .iter()
+        .enumerate()
+        .filter_map(|(i, &start)| {
+            let end = events.get(i + 1).copied().unwrap_or(usize::MAX);
+            let span: Vec<&FrameRecord> = records
+                .iter()
+                .filter(|r| r.frame >= start && r.frame < end)
+                .collect();
+            // An event at or past the last frame governs nothing.
+            (!span.is_empty()).then(|| EventSummary {
+                frame: start,
+                frames_to_change: span.iter().find(|r| r.updated).map(|r| r.frame - start),
+                frames: span.len(),
+                rot_mean_deg: span.iter().map(|r| axis(r).sum::<f64>() / 3.0).sum::<f64>()
+                    / span.len() as f64,
+                rot_max_deg: span.iter().flat_map(|r| axis(r)).fold(0.0, f64::max),
+            })
+        })
+        .collect()
+}
+
+fn reaction_key(frames_to_change: Option<usize>) -> String {
+    match frames_to_change {
+        None => "none".into(),
+        Some(d) if d >= 3 => "3+".into(),
+        Some(d) => d.to_string(),
+    }
+}
+
 impl Summary {
-    pub fn compute(records: &[FrameRecord], skip: usize) -> Self {
+    /// The summary over frames `>= skip`; `events` are the drift event frames, ascending.
+    pub fn compute(records: &[FrameRecord], skip: usize, events: &[usize]) -> Self {
         let counted: Vec<&FrameRecord> = records.iter().filter(|r| r.frame >= skip).collect();
         let n = counted.len().max(1) as f64;
         // Float sums start at −0.0; an empty selection reads better as 0.
@@ -115,6 +178,19 @@ impl Summary {
         for s in by_source.values_mut() {
             s.replaced_rot_mean_deg /= s.count as f64;
             s.new_rot_mean_deg /= s.count as f64;
+        }
+        let events = event_summaries(records, events);
+        let mut by_reaction = std::collections::BTreeMap::<String, ReactionSummary>::new();
+        for e in events.iter().filter(|e| e.frame >= skip) {
+            let g = by_reaction
+                .entry(reaction_key(e.frames_to_change))
+                .or_default();
+            g.events += 1;
+            g.frames += e.frames;
+            g.rot_mean_deg += e.rot_mean_deg * e.frames as f64;
+        }
+        for g in by_reaction.values_mut() {
+            g.rot_mean_deg /= g.frames as f64;
         }
         let mut states = std::collections::BTreeMap::new();
         for r in records {
@@ -167,6 +243,8 @@ impl Summary {
             updates_published: records.iter().filter(|r| r.updated).count(),
             updates_by_source: by_source,
             states,
+            events,
+            events_by_reaction: by_reaction,
         }
     }
 
@@ -226,6 +304,19 @@ impl Summary {
                 s.count, s.worse, s.replaced_rot_mean_deg, s.new_rot_mean_deg
             )?;
         }
+        if !self.events_by_reaction.is_empty() {
+            writeln!(
+                w,
+                "  drift events by frames to the first change after them:"
+            )?;
+        }
+        for (key, g) in &self.events_by_reaction {
+            writeln!(
+                w,
+                "    {key:<5} {:>3} events; mean error over their {} frames {:.3} deg",
+                g.events, g.frames, g.rot_mean_deg
+            )?;
+        }
         Ok(())
     }
 }
@@ -235,4 +326,69 @@ impl Summary {
 pub struct Report {
     pub frames: Vec<FrameRecord>,
     pub summary: Summary,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn record(frame: usize, err_deg: f64, updated: bool) -> FrameRecord {
+        FrameRecord {
+            frame,
+            source: format!("{frame:010}"),
+            t_cam_lidar: vec![0.0; 16],
+            t_true: vec![0.0; 16],
+            confidence: 1.0,
+            state: "monitoring".into(),
+            stage: "fine".into(),
+            updated,
+            update: updated.then(|| "window".into()),
+            replaced_rot_err_mean_deg: updated.then_some(1.0),
+            update_ms: 1.0,
+            rot_err_deg: vec![err_deg, -err_deg, 0.0],
+            rot_err_angle_deg: err_deg,
+            trans_err_m: vec![0.0; 3],
+            uncorrected_rot_err_deg: vec![0.0; 3],
+            uncorrected_trans_err_m: vec![0.0; 3],
+            covariance_diag: vec![0.0; 6],
+            points_h: 0,
+            points_v: 0,
+            segments: 0,
+        }
+    }
+
+    #[test]
+    fn events_are_grouped_by_how_soon_a_change_followed() {
+        // Events at 0 (changed on frame 1), 4 (on its own frame), 6 (never), 10 (past the end).
+        let errs = [0.9, 0.3, 0.3, 0.3, 0.6, 0.0, 0.6, 0.6, 0.6];
+        let changed = [1, 4];
+        let records: Vec<FrameRecord> = errs
+            .iter()
+            .enumerate()
+            .map(|(k, &e)| record(k, e, changed.contains(&k)))
+            .collect();
+        let s = Summary::compute(&records, 2, &[0, 4, 6, 10]);
+        let reactions: Vec<_> = s
+            .events
+            .iter()
+            .map(|e| (e.frame, e.frames_to_change, e.frames))
+            .collect();
+        assert_eq!(reactions, [(0, Some(1), 4), (4, Some(0), 2), (6, None, 3)]);
+        // Per-axis mean of [e, -e, 0] is 2e/3; the max is e.
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
+        assert!(close(s.events[0].rot_mean_deg, 2.0 / 3.0 * 1.8 / 4.0));
+        assert!(close(s.events[1].rot_max_deg, 0.6));
+        // The event at frame 0 is before `skip`: only 4 and 6 are grouped.
+        assert_eq!(
+            s.events_by_reaction.keys().collect::<Vec<_>>(),
+            ["0", "none"]
+        );
+        assert!(close(
+            s.events_by_reaction["0"].rot_mean_deg,
+            2.0 / 3.0 * 0.3
+        ));
+        assert_eq!(s.events_by_reaction["none"].frames, 3);
+        assert!(close(s.events_by_reaction["none"].rot_mean_deg, 0.4));
+        assert_eq!(reaction_key(Some(7)), "3+");
+    }
 }
