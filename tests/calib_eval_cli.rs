@@ -78,7 +78,13 @@ fn synthetic_run_writes_the_report_contract_and_plots() {
 /// Every change names the test that published it and what it replaced, a held frame names neither,
 /// and the summary's per-source counts and means are those of the frames (all counted: `--skip 0`).
 fn assert_update_sources_add_up(frames: &[serde_json::Value], summary: &serde_json::Value) {
-    let names = ["window", "repeated", "newest-frame", "refinement"];
+    let names = [
+        "window",
+        "repeated",
+        "newest-frame",
+        "newest-pair",
+        "refinement",
+    ];
     let mut expect = std::collections::BTreeMap::<&str, (u64, u64, f64, f64)>::new();
     for f in frames {
         let updated = f["updated"].as_bool().expect("updated flag");

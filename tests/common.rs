@@ -22,8 +22,13 @@ pub struct Run {
 
 /// Run the estimator over `frames` frames of `source` (looping), the mount drifting by `drift`.
 pub fn run(source: &FrameSource, drift: &Drift, frames: usize) -> Run {
+    run_with(EstimatorConfig::default(), source, drift, frames)
+}
+
+/// [`run`] with a given estimator configuration.
+pub fn run_with(cfg: EstimatorConfig, source: &FrameSource, drift: &Drift, frames: usize) -> Run {
     let t_calib = source.t_calib();
-    let mut est = Estimator::new(EstimatorConfig::default(), source.intrinsics(), t_calib);
+    let mut est = Estimator::new(cfg, source.intrinsics(), t_calib);
     let mut out = Run {
         errors: vec![],
         uncorrected: vec![],

@@ -8,9 +8,9 @@
 //! they replaced; the worst was 1.16° worse (seed 4, the one seed that ends worse than 0.52°). The
 //! bounds asserted here hold on the runs below with a margin.
 
-use calib_core::{PoseError, UpdateSource};
+use calib_core::{EstimatorConfig, PoseError, UpdateSource};
 use calib_datasets::{Drift, FrameSource};
-use calib_system_tests::{Run, kitti_drive, mean_axis_deg, run};
+use calib_system_tests::{Run, kitti_drive, mean_axis_deg, run, run_with};
 
 /// Every change of the published extrinsic, as (frame, error of the new one, error of the old one),
 /// both against the truth of that frame (geodesic degrees, metres).
@@ -31,7 +31,7 @@ fn changes(r: &Run) -> Vec<(usize, f64, f64, f64, f64)> {
         .collect()
 }
 
-/// Per publishing test: its changes' mean geodesic error before and after, in degrees. The three that
+/// Per publishing test: its changes' mean geodesic error before and after, in degrees. The four that
 /// correct a detected miscalibration must each bring the extrinsic nearer the truth on average; the
 /// refinement, which follows the score between corrections, may lose up to `refine_slack_deg` (on
 /// KITTI it carries the scene's own offset: seed 1 measured 0.499° → 0.499° over 12 changes; over
@@ -127,4 +127,25 @@ fn kitti_drift_run_publishes_changes_that_help() {
     // which publish about twice as many changes; over twelve seeds 235 of 254, the worst +0.30°).
     assert_changes_help("KITTI paper protocol seed 1", &r, 0.8, 0.4);
     assert_each_source_helps("KITTI paper protocol seed 1", &r, 0.05);
+}
+
+/// The newest-pair test (off by default) on the same run: it publishes, its changes help, and the
+/// others still do. Measured with `step_pair_max_deg = 1.25`: one newest-pair change, at frame 11,
+/// 0.912° → 0.167° geodesic; 20 of 24 changes better or within 0.1°, the worst +0.41° (the
+/// refinement at frame 44 into the scene's second mode, roll +0.83° and pitch −0.38° from the truth,
+/// where the default run arrives too, through the window gate at frame 42).
+#[test]
+fn kitti_newest_pair_publishes_changes_that_help() {
+    let src = FrameSource::kitti_raw(&kitti_drive()).expect("KITTI drive");
+    let n = src.len() * 3;
+    let drift = Drift::paper(1, n as u64);
+    let mut cfg = EstimatorConfig::default();
+    cfg.set("step_pair_max_deg", 1.25).expect("a known key");
+    let r = run_with(cfg, &src, &drift, n);
+    assert!(
+        r.sources.contains(&Some(UpdateSource::NewestPair)),
+        "the newest-pair test never published on KITTI seed 1"
+    );
+    assert_changes_help("KITTI seed 1 with the newest-pair test", &r, 0.8, 0.45);
+    assert_each_source_helps("KITTI seed 1 with the newest-pair test", &r, 0.05);
 }

@@ -113,8 +113,14 @@ pub struct EstimatorConfig {
     pub step_evaluations: usize,
     /// The newest-frame search moves each rotation axis by at most this much (degrees): one frame's
     /// optimum a degree away is as often an aliased line pattern as a shift; those wait for the
-    /// window gate.
+    /// newest-pair test or the window gate.
     pub step_max_deg: f64,
+    /// On the frame after one whose own shift fell short of the newest-frame tests (or wanted more
+    /// than `step_max_deg`), the two newest frames are searched and tested together against the
+    /// older ones, up to `step_pair_max_deg` per axis: the step's frame and its successor share the
+    /// evidence one frame alone did not have. 0: off, the default: on KITTI it gained 0.007° ± 0.004°
+    /// over 48 protocol seeds for a quarter more search time at p99 (1.25° measured, see README).
+    pub step_pair_max_deg: f64,
 }
 
 impl Default for EstimatorConfig {
@@ -167,6 +173,7 @@ impl Default for EstimatorConfig {
             step_z_older: 5.0,
             step_evaluations: 500,
             step_max_deg: 0.75,
+            step_pair_max_deg: 0.0,
         }
     }
 }
@@ -268,6 +275,7 @@ impl EstimatorConfig {
             "step_evaluations" => self.step_evaluations = v as usize,
             "step_z_older" => self.step_z_older = v,
             "step_max_deg" => self.step_max_deg = v,
+            "step_pair_max_deg" => self.step_pair_max_deg = v,
             // The start step, with the smallest step a quarter of it.
             "fine_trans_step_m" => {
                 (self.fine_steps.trans, self.fine_min_steps.trans) = (v, v / 4.0)
@@ -341,15 +349,18 @@ pub enum UpdateSource {
     /// The newest frame alone preferred a shifted extrinsic that the window's older frames object
     /// to: a mount shift caught on the frame it happened.
     NewestFrame,
+    /// The same test on the two newest frames together, the frame after the newest alone fell short.
+    NewestPair,
     /// The rotation-only refinement over the frames since the last correction.
     Refinement,
 }
 
 impl UpdateSource {
-    pub const ALL: [UpdateSource; 4] = [
+    pub const ALL: [UpdateSource; 5] = [
         UpdateSource::Window,
         UpdateSource::Repeated,
         UpdateSource::NewestFrame,
+        UpdateSource::NewestPair,
         UpdateSource::Refinement,
     ];
 
@@ -358,6 +369,7 @@ impl UpdateSource {
             UpdateSource::Window => "window",
             UpdateSource::Repeated => "repeated",
             UpdateSource::NewestFrame => "newest-frame",
+            UpdateSource::NewestPair => "newest-pair",
             UpdateSource::Refinement => "refinement",
         }
     }
@@ -460,6 +472,8 @@ pub struct Estimator {
     /// The last correction short of the pooled gate, and for how many consecutive frames the search
     /// has found it.
     pending: Option<(Pose, usize)>,
+    /// The newest frame alone found a shift last frame that its tests did not publish.
+    shift_unconfirmed: bool,
     image: ImageFeatures,
     local: LocalMap,
     /// `window + 1` slots: the spare receives the incoming frame, so a featureless frame never evicts a
@@ -526,6 +540,7 @@ impl Estimator {
             stage: Stage::Coarse,
             correcting: false,
             pending: None,
+            shift_unconfirmed: false,
             cfg,
         }
     }
@@ -552,6 +567,7 @@ impl Estimator {
     pub fn reset(&mut self) {
         self.order.clear();
         self.epoch = 0;
+        self.shift_unconfirmed = false;
         for s in &mut self.local.scans {
             s.valid = false;
         }
@@ -880,12 +896,35 @@ impl Estimator {
         } else {
             self.pending = None;
         }
+        let unconfirmed_before = std::mem::take(&mut self.shift_unconfirmed);
         if report.update.is_none() && self.cfg.step_z > 0.0 && n > 1 {
-            let newest = &kept[m - 1..];
-            let older = &window[..n - 1];
-            if let Some(shifted) =
-                step_search(&mut self.searcher, &self.cfg, newest, older, &k, &bounds)
-            {
+            // The newest `frames` frames against the window's older ones, within `max_deg` per axis.
+            let mut shift_in = |frames: usize, max_deg: f64| {
+                step_search(
+                    &mut self.searcher,
+                    &self.cfg,
+                    &kept[m - frames..],
+                    &window[..n - frames],
+                    &k,
+                    &Bounds {
+                        max_update_rot: max_deg.to_radians(),
+                        ..bounds
+                    },
+                )
+            };
+            let mut frames = 1;
+            let single = shift_in(frames, self.cfg.step_max_deg);
+            let mut found = single.shift.map(|p| (p, UpdateSource::NewestFrame));
+            // Only after a shift the newest frame alone found but could not confirm: there the pair
+            // has something to confirm, and it costs a second search.
+            if found.is_none() && self.cfg.step_pair_max_deg > 0.0 && unconfirmed_before && n >= 3 {
+                frames = 2;
+                let pair = shift_in(frames, self.cfg.step_pair_max_deg);
+                found = pair.shift.map(|p| (p, UpdateSource::NewestPair));
+            }
+            self.shift_unconfirmed = single.proposed && single.shift.is_none() && found.is_none();
+            let newest = &kept[m - frames..];
+            if let Some((shifted, source)) = found {
                 let after = self.searcher.neighbourhood(
                     newest,
                     &k,
@@ -895,10 +934,10 @@ impl Estimator {
                     self.cfg.detection_steps,
                 );
                 self.accepted = shifted;
-                report.update = Some(UpdateSource::NewestFrame);
+                report.update = Some(source);
                 published = after;
                 self.pending = None;
-                self.epoch = 1;
+                self.epoch = newest.len();
                 // The shift is a detected miscalibration, whatever the window's F_c said before.
                 self.correcting = true;
             }
@@ -1081,9 +1120,18 @@ fn refine(
     (total > cfg.refine_z * se && each).then_some(outcome.pose)
 }
 
-/// The newest frame alone: the coarse stage, then a rotation-only climb on the thin map; the result
-/// if that frame prefers it to the published extrinsic by `step_z` of its standard errors and it moves
-/// some rotation axis by `step_min_deg`.
+/// What the newest-frame search found.
+struct StepOutcome {
+    /// A shift of at least `step_min_deg` on some axis, published or not.
+    proposed: bool,
+    /// The shift, when it passed the tests.
+    shift: Option<Pose>,
+}
+
+/// The newest frame(s) alone, within `bounds.max_update_rot` per axis: the coarse stage, then a
+/// rotation-only climb on the thin map; the result if those frames prefer it to the published
+/// extrinsic by `step_z` of their standard errors on both maps, the older frames object by
+/// `step_z_older` of theirs, and it moves some rotation axis by `step_min_deg`, short of the bound.
 fn step_search(
     searcher: &mut Searcher,
     cfg: &EstimatorConfig,
@@ -1091,21 +1139,27 @@ fn step_search(
     older: &[&WindowFrame],
     k: &Intrinsics,
     bounds: &Bounds,
-) -> Option<Pose> {
-    let bounds = &Bounds {
-        max_update_rot: cfg.step_max_deg.to_radians(),
-        ..*bounds
-    };
+) -> StepOutcome {
     let coarse = coarse_search(searcher, cfg, newest, k, bounds);
     let budget = cfg.step_evaluations.saturating_sub(coarse.evaluations);
     let fine = thin_rotation_climb(searcher, cfg, newest, k, &coarse.pose, budget, bounds);
     let step = pose_delta(&(fine.pose * bounds.start.inverse()));
     let largest = step.fixed_rows::<3>(0).amax();
-    // At the bound the frame wants more than this path may give: a larger shift, or an alias; the
-    // window gate decides those.
-    let at_bound = largest > (cfg.step_max_deg.to_radians() - cfg.fine_min_steps.rot).max(0.0);
-    if largest < cfg.step_min_deg.to_radians() || at_bound {
-        return None;
+    if largest < cfg.step_min_deg.to_radians() {
+        return StepOutcome {
+            proposed: false,
+            shift: None,
+        };
+    }
+    // At the bound the frame wants more than this path may give: a larger shift, or an alias (a
+    // bounded climb trades one axis for another: on the synthetic street a 1° step came out 0.76°
+    // the wrong way in roll). The next frame's pair test or the window gate decides those.
+    let at_bound = largest > (bounds.max_update_rot - cfg.fine_min_steps.rot).max(0.0);
+    if at_bound {
+        return StepOutcome {
+            proposed: true,
+            shift: None,
+        };
     }
     // Gain of the shifted pose over the published one, and its standard error.
     let gain = |frames: &[&WindowFrame], stage| {
@@ -1125,8 +1179,11 @@ fn step_search(
     // as clearly. A stretch of scene whose lines constrain one direction poorly (pitch against roll,
     // all points on one side) moves the optimum of several frames in a row the same way; a mount
     // shift splits the window.
-    (newest_prefers(Stage::Fine) && newest_prefers(Stage::Coarse) && older_object())
-        .then_some(fine.pose)
+    StepOutcome {
+        proposed: true,
+        shift: (newest_prefers(Stage::Fine) && newest_prefers(Stage::Coarse) && older_object())
+            .then_some(fine.pose),
+    }
 }
 
 /// The coarse stage: the best rotation of a grid around the start, then the first-better climb on the

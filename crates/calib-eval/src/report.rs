@@ -16,7 +16,8 @@ pub struct FrameRecord {
     pub state: String,
     pub stage: String,
     pub updated: bool,
-    /// The test that published the change (`window`, `repeated`, `newest-frame`, `refinement`), or
+    /// The test that published the change (`window`, `repeated`, `newest-frame`, `newest-pair`,
+    /// `refinement`), or
     /// null when the estimate was held.
     pub update: Option<String>,
     /// On a change: the mean per-axis rotation error (degrees) the replaced estimate has against this
