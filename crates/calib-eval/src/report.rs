@@ -17,8 +17,7 @@ pub struct FrameRecord {
     pub stage: String,
     pub updated: bool,
     /// The test that published the change (`window`, `repeated`, `newest-frame`, `newest-pair`,
-    /// `refinement`), or
-    /// null when the estimate was held.
+    /// `refinement`), or null when the estimate was held.
     pub update: Option<String>,
     /// On a change: the mean per-axis rotation error (degrees) the replaced estimate has against this
     /// frame's truth, i.e. what holding it would have given.
@@ -117,11 +116,18 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[rank - 1]
 }
 
+/// Mean over the three axes of |per-axis error|.
+fn axis_mean(v: &[f64]) -> f64 {
+    v.iter().map(|x| x.abs()).sum::<f64>() / 3.0
+}
+
+/// Largest |per-axis error|.
+fn axis_max(v: &[f64]) -> f64 {
+    v.iter().fold(0.0f64, |a, x| a.max(x.abs()))
+}
+
 /// Per event, from the records (ordered by frame): the first change at or after it and its errors.
 fn event_summaries(records: &[FrameRecord], events: &[usize]) -> Vec<EventSummary> {
-    fn axis(r: &FrameRecord) -> impl Iterator<Item = f64> + '_ {
-        r.rot_err_deg.iter().map(|x| x.abs())
-    }
     events
         .iter()
         .enumerate()
@@ -136,9 +142,12 @@ fn event_summaries(records: &[FrameRecord], events: &[usize]) -> Vec<EventSummar
                 frame: start,
                 frames_to_change: span.iter().find(|r| r.updated).map(|r| r.frame - start),
                 frames: span.len(),
-                rot_mean_deg: span.iter().map(|r| axis(r).sum::<f64>() / 3.0).sum::<f64>()
+                rot_mean_deg: span.iter().map(|r| axis_mean(&r.rot_err_deg)).sum::<f64>()
                     / span.len() as f64,
-                rot_max_deg: span.iter().flat_map(|r| axis(r)).fold(0.0, f64::max),
+                rot_max_deg: span
+                    .iter()
+                    .map(|r| axis_max(&r.rot_err_deg))
+                    .fold(0.0, f64::max),
             })
         })
         .collect()
@@ -159,8 +168,6 @@ impl Summary {
         let n = counted.len().max(1) as f64;
         // Float sums start at −0.0; an empty selection reads better as 0.
         let n = if counted.is_empty() { f64::INFINITY } else { n };
-        let axis_mean = |v: &[f64]| v.iter().map(|x| x.abs()).sum::<f64>() / 3.0;
-        let axis_max = |v: &[f64]| v.iter().fold(0.0f64, |a, x| a.max(x.abs()));
         let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
         let angle = |v: &[f64]| norm(v);
         let mut times: Vec<f64> = records.iter().map(|r| r.update_ms).collect();
