@@ -52,11 +52,18 @@ impl VoxelTable {
     #[inline]
     fn key_of(&self, p: [f32; 3]) -> Option<u64> {
         let f = |v: f32| -> Option<u64> {
-            let c = (v * self.inv_res).floor();
-            if c.abs() > 1.0e6 || !c.is_finite() {
+            let s = v * self.inv_res;
+            if !s.is_finite() {
                 return None;
             }
-            Some(((c as i64 + (1 << 20)) as u64) & 0x1f_ffff)
+            // floor by truncation: without SSE4.1 (the baseline x86-64 target) `f32::floor` is a
+            // libm call, 2–3 % of a frame here. The cast saturates; far cells fail the test below.
+            let t = s as i64;
+            let c = t - ((t as f32) > s) as i64;
+            if c.unsigned_abs() > 1_000_000 {
+                return None;
+            }
+            Some(((c + (1 << 20)) as u64) & 0x1f_ffff)
         };
         Some((f(p[0])? << 42) | (f(p[1])? << 21) | f(p[2])?)
     }
