@@ -488,6 +488,8 @@ pub struct Estimator {
     epoch: usize,
     spare: usize,
     searcher: Searcher,
+    /// The last [`WindowFrame::id`] given.
+    next_frame_id: u64,
     /// First image row the next image is processed from: the highest projected line point of the
     /// newest frame, less `ROW_MARGIN_PX` (0 until a frame has been seen).
     row_start: usize,
@@ -531,6 +533,7 @@ impl Estimator {
             epoch: 0,
             spare: 0,
             searcher: Searcher::new(),
+            next_frame_id: 0,
             row_start: 0,
             k,
             initial,
@@ -697,6 +700,9 @@ impl Estimator {
         self.row_start = self.highest_row(spare);
         let frame = &mut self.frames[spare];
         frame.seq = seq;
+        // New contents: the searcher's cached scores of whatever the slot held before do not apply.
+        self.next_frame_id += 1;
+        frame.id = self.next_frame_id;
         let (nh, nv) = (frame.horizontal.len(), frame.vertical.len());
         let mut report = FrameReport {
             seq,

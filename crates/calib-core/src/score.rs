@@ -45,6 +45,9 @@ pub struct WindowFrame {
     pub weighting: ClassWeighting,
     /// Caller's sequence number of the LiDAR scan.
     pub seq: u64,
+    /// Identity of the frame's contents for the searcher's score cache, given by the estimator when
+    /// the frame enters the window (its points and maps never change after that); 0: never cached.
+    pub id: u64,
 }
 
 impl WindowFrame {
@@ -55,6 +58,7 @@ impl WindowFrame {
             vertical: PointsSoA::with_capacity(max_points),
             weighting: ClassWeighting::PerPoint,
             seq: 0,
+            id: 0,
         }
     }
 

@@ -1,6 +1,8 @@
 //! Adaptive 6-DoF search over the 3⁶ − 1 = 728 neighbours, Levinson & Thrun's F_c, and a quadratic
 //! fit of the score surface for the covariance.
 
+use std::collections::HashMap;
+
 use nalgebra::{Matrix6, SMatrix, SVector, SymmetricEigen, Vector6};
 use rayon::prelude::*;
 
@@ -82,7 +84,38 @@ pub struct Searcher {
     fit_rhs: SVector<f64, 28>,
     features: Vec<[f64; 28]>,
     grid: Vec<(Pose, f64)>,
+    /// Per-frame scores already computed, one table per frame (by [`WindowFrame::id`]).
+    cache: Vec<FrameCache>,
+    /// The scores of the candidates being evaluated that were not in the cache, per frame, with a
+    /// bit per frame saying which: entered into the cache once the parallel evaluation is done.
+    fresh: Vec<([f32; CACHED_FRAMES], u32)>,
 }
+
+/// A frame's scores by candidate projection and stage. A frame stays in the window (and the
+/// refinement window) for up to 9 searches, and each search scores it at poses the previous ones
+/// already scored: the detection neighbourhood and the coarse grid around an unchanged extrinsic,
+/// the refinement's climb along the same path. A score depends only on the frame and the
+/// projection, so the cached value is the one a new computation would give, bit for bit.
+struct FrameCache {
+    id: u64,
+    scores: HashMap<ScoreKey, f32>,
+}
+
+/// The projection matrix's bits and the stage.
+type ScoreKey = ([u32; 12], bool);
+
+fn score_key(p: &Projection, stage: Stage) -> ScoreKey {
+    (p.m.map(f32::to_bits), stage == Stage::Fine)
+}
+
+/// Frames a search may cache (the estimator keeps at most 16); frames beyond are scored afresh.
+const CACHED_FRAMES: usize = 16;
+/// Tables kept: the kept frames, the one entering, and slack.
+const CACHE_TABLES: usize = CACHED_FRAMES + 2;
+/// Entries per table; a full table is emptied and refilled (recent poses are the ones reused).
+const CACHE_ENTRIES: usize = 8192;
+/// Candidates scored in one parallel pass at most: the 3⁶ neighbourhood or a 15³ rotation grid.
+const MAX_CANDIDATES: usize = 15 * 15 * 15;
 
 /// Candidates evaluated together: the first better one within a block wins, in the fixed order.
 const BLOCK: usize = 52;
@@ -136,7 +169,14 @@ impl Searcher {
             fit_inv,
             fit_rhs: SVector::zeros(),
             features,
-            grid: Vec::with_capacity(15 * 15 * 15),
+            grid: Vec::with_capacity(MAX_CANDIDATES),
+            cache: (0..CACHE_TABLES)
+                .map(|_| FrameCache {
+                    id: 0,
+                    scores: HashMap::with_capacity(CACHE_ENTRIES),
+                })
+                .collect(),
+            fresh: vec![([0.0; CACHED_FRAMES], 0); MAX_CANDIDATES],
         }
     }
 
@@ -155,6 +195,115 @@ impl Searcher {
             .sum()
     }
 
+    /// The cache table of each frame (`None`: not cached), claiming a table for frames that have
+    /// none: the one of the oldest frame (the smallest id; frames leave the window oldest first).
+    fn cache_tables(&mut self, frames: &[&WindowFrame]) -> [Option<usize>; CACHED_FRAMES] {
+        let mut tables = [None; CACHED_FRAMES];
+        for (slot, f) in tables.iter_mut().zip(frames) {
+            if f.id == 0 {
+                continue;
+            }
+            if let Some(i) = self.cache.iter().position(|c| c.id == f.id) {
+                *slot = Some(i);
+                continue;
+            }
+            let in_use = |c: &FrameCache| frames.iter().any(|g| g.id == c.id && c.id != 0);
+            let free = (0..self.cache.len())
+                .filter(|&i| !in_use(&self.cache[i]))
+                .min_by_key(|&i| self.cache[i].id);
+            if let Some(i) = free {
+                self.cache[i].id = f.id;
+                self.cache[i].scores.clear();
+                *slot = Some(i);
+            }
+        }
+        tables
+    }
+
+    /// Window score of projection `p`, each frame's from its cache table when there; the scores
+    /// computed go to `fresh` (bit `j` of its mask for frame `j`). Summed in frame order as
+    /// [`Searcher::window_score`] does, so the result is the same bit for bit.
+    fn cached_window_score(
+        frames: &[&WindowFrame],
+        tables: &[Option<usize>; CACHED_FRAMES],
+        cache: &[FrameCache],
+        p: &Projection,
+        stage: Stage,
+        alpha: f32,
+        fresh: &mut ([f32; CACHED_FRAMES], u32),
+    ) -> f64 {
+        let key = score_key(p, stage);
+        fresh.1 = 0;
+        frames
+            .iter()
+            .enumerate()
+            .map(|(j, f)| {
+                let table = tables.get(j).copied().flatten();
+                if let Some(&v) = table.and_then(|t| cache[t].scores.get(&key)) {
+                    return v as f64;
+                }
+                let v = f.score(p, stage, alpha);
+                if table.is_some() {
+                    fresh.0[j] = v;
+                    fresh.1 |= 1 << j;
+                }
+                v as f64
+            })
+            .sum()
+    }
+
+    /// Enter the fresh scores of candidates `range` (candidate `i` at `pose(i)`) into the cache.
+    fn remember(
+        &mut self,
+        k: &Intrinsics,
+        tables: &[Option<usize>; CACHED_FRAMES],
+        range: std::ops::Range<usize>,
+        pose: impl Fn(usize) -> Pose,
+        stage: Stage,
+    ) {
+        for i in range {
+            let (values, mask) = self.fresh[i];
+            if mask == 0 {
+                continue;
+            }
+            let key = score_key(&Projection::new(k, &pose(i)), stage);
+            for (j, table) in tables.iter().enumerate() {
+                if let Some(t) = table.filter(|_| mask & (1 << j) != 0) {
+                    let scores = &mut self.cache[t].scores;
+                    if scores.len() >= CACHE_ENTRIES {
+                        scores.clear();
+                    }
+                    scores.insert(key, values[j]);
+                }
+            }
+        }
+    }
+
+    /// Window score of one pose through the cache.
+    fn score_one(
+        &mut self,
+        frames: &[&WindowFrame],
+        k: &Intrinsics,
+        t: &Pose,
+        stage: Stage,
+        alpha: f32,
+    ) -> f64 {
+        let tables = self.cache_tables(frames);
+        let mut fresh = ([0.0; CACHED_FRAMES], 0);
+        let s = Self::cached_window_score(
+            frames,
+            &tables,
+            &self.cache,
+            &Projection::new(k, t),
+            stage,
+            alpha,
+            &mut fresh,
+        );
+        self.fresh[0] = fresh;
+        self.remember(k, &tables, 0..1, |_| *t, stage);
+        s
+    }
+
     /// Scores of neighbours `range` of `center` into `self.scores[range]` (out-of-bounds ones get −∞).
     #[allow(clippy::too_many_arguments)]
     fn evaluate(
@@ -169,6 +318,7 @@ impl Searcher {
         bounds: Option<&Bounds>,
         rotation_only: bool,
     ) {
+        let tables = self.cache_tables(frames);
         let table = if rotation_only {
             &self.rotation_offsets
         } else {
@@ -180,21 +330,28 @@ impl Searcher {
             *p = perturb(center, &steps.delta(o));
         }
         let poses = &self.poses[range.clone()];
+        let cache = &self.cache;
         // A zero translation step freezes translation: those neighbours duplicate rotation-only ones.
         let frozen = steps.trans == 0.0;
-        self.scores[range]
+        self.scores[range.clone()]
             .par_iter_mut()
+            .zip(self.fresh[range.clone()].par_iter_mut())
             .zip(poses.par_iter())
             .zip(offsets.par_iter())
-            .for_each(|((s, p), o)| {
+            .for_each(|(((s, fresh), p), o)| {
+                fresh.1 = 0;
                 *s = if frozen && o[3..].iter().any(|&v| v != 0) {
                     f64::NAN
                 } else if bounds.is_none_or(|b| b.contains(p)) {
-                    Self::window_score(frames, k, p, stage, alpha)
+                    let p = Projection::new(k, p);
+                    Self::cached_window_score(frames, &tables, cache, &p, stage, alpha, fresh)
                 } else {
                     f64::NEG_INFINITY
                 };
             });
+        let poses = std::mem::take(&mut self.poses);
+        self.remember(k, &tables, range, |i| poses[i], stage);
+        self.poses = poses;
     }
 
     /// Hill-climb from `start`: scan the neighbours in order, jump to the first better one and restart
@@ -215,7 +372,7 @@ impl Searcher {
         bounds: &Bounds,
     ) -> SearchOutcome {
         let mut center = *start;
-        let start_score = Self::window_score(frames, k, &center, stage, alpha);
+        let start_score = self.score_one(frames, k, &center, stage, alpha);
         let mut best = start_score;
         let mut steps = start_steps;
         let mut moves = 0;
@@ -289,7 +446,7 @@ impl Searcher {
     }
 
     /// The best rotation on a `(2n+1)³` grid of `step` around `center` (rotation about the camera axes,
-    /// translation held), by window score: the start of the coarse climb, so that it begins in the
+    /// translation held; `n` at most 7), by window score: the start of the coarse climb, so that it begins in the
     /// best basin within reach instead of the nearest one.
     #[allow(clippy::too_many_arguments)]
     pub fn best_rotation_on_grid(
@@ -303,8 +460,11 @@ impl Searcher {
         n: i32,
         bounds: &Bounds,
     ) -> (Pose, f64) {
+        // At most 15³ poses: the buffers are sized for that.
+        let n = n.min(7);
         let side = (2 * n + 1) as usize;
         let count = side * side * side;
+        let tables = self.cache_tables(frames);
         let grid = &mut self.grid;
         grid.clear();
         for i in 0..count {
@@ -323,11 +483,19 @@ impl Searcher {
             );
             grid.push((perturb(center, &d), f64::NEG_INFINITY));
         }
-        grid.par_iter_mut().for_each(|(p, s)| {
-            if bounds.contains(p) {
-                *s = Self::window_score(frames, k, p, stage, alpha);
-            }
-        });
+        let cache = &self.cache;
+        grid.par_iter_mut()
+            .zip(self.fresh[..count].par_iter_mut())
+            .for_each(|((p, s), fresh)| {
+                fresh.1 = 0;
+                if bounds.contains(p) {
+                    let p = Projection::new(k, p);
+                    *s = Self::cached_window_score(frames, &tables, cache, &p, stage, alpha, fresh);
+                }
+            });
+        let grid = std::mem::take(&mut self.grid);
+        self.remember(k, &tables, 0..count, |i| grid[i].0, stage);
+        self.grid = grid;
         self.grid
             .iter()
             .cloned()
@@ -348,7 +516,7 @@ impl Searcher {
         alpha: f32,
         steps: Steps,
     ) -> Neighbourhood {
-        let c = Self::window_score(frames, k, center, stage, alpha);
+        let c = self.score_one(frames, k, center, stage, alpha);
         self.evaluate(
             frames,
             k,
@@ -607,6 +775,83 @@ mod tests {
                 assert!(out.score > 0.99 * best, "6-DoF: {} of {best}", out.score);
             }
         }
+    }
+
+    /// Climbs, grids and neighbourhoods through the cache give what uncached frames (id 0) give, bit
+    /// for bit, on the first pass and on repeats served from the cache; and a frame whose contents
+    /// changed under a new id is scored afresh.
+    #[test]
+    fn cached_scores_are_the_scores() {
+        let (plain, k) = cross();
+        let mut a = plain.clone();
+        a.id = 1;
+        let mut b = plain.clone();
+        b.vertical.clear();
+        for i in 0..40 {
+            b.vertical.push([0.05, (i as f32 - 20.0) * 0.07, 9.0]);
+        }
+        let plain_b = WindowFrame { id: 0, ..b.clone() };
+        b.id = 2;
+        let start = perturb(
+            &Pose::identity(),
+            &Delta::new(0.01, -0.008, 0.012, 0.0, 0.0, 0.0),
+        );
+        let run = |s: &mut Searcher, frames: &[&WindowFrame]| {
+            let climb = s.climb(
+                frames,
+                &k,
+                &start,
+                Stage::Fine,
+                0.65,
+                Steps::deg_m(0.2, 0.01),
+                Steps::deg_m(0.025, 0.0025),
+                200,
+                5_000,
+                &unbounded(),
+            );
+            let grid = s.best_rotation_on_grid(
+                frames,
+                &k,
+                &start,
+                Stage::Coarse,
+                0.65,
+                0.004,
+                2,
+                &unbounded(),
+            );
+            let nbhd = s.neighbourhood(
+                frames,
+                &k,
+                &start,
+                Stage::Fine,
+                0.65,
+                Steps::deg_m(0.2, 0.01),
+            );
+            (
+                climb.pose.to_homogeneous(),
+                climb.score.to_bits(),
+                climb.evaluations,
+                grid.0.to_homogeneous(),
+                grid.1.to_bits(),
+                nbhd.center_score.to_bits(),
+                nbhd.fraction_lower.to_bits(),
+            )
+        };
+        let uncached = run(&mut Searcher::new(), &[&plain, &plain_b]);
+        let mut s = Searcher::new();
+        assert_eq!(run(&mut s, &[&a, &b]), uncached);
+        assert!(s.cache.iter().any(|c| c.id == 1 && !c.scores.is_empty()));
+        assert_eq!(run(&mut s, &[&a, &b]), uncached, "served from the cache");
+        // Frame 2's slot refilled with frame 1's contents, under a new id: frame 1's scores, not the
+        // cached ones of frame 2.
+        let refilled = WindowFrame {
+            id: 3,
+            ..plain.clone()
+        };
+        assert_eq!(
+            run(&mut s, &[&a, &refilled]),
+            run(&mut Searcher::new(), &[&plain, &plain])
+        );
     }
 
     #[test]
