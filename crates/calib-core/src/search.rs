@@ -113,7 +113,7 @@ const CACHED_FRAMES: usize = 16;
 /// Tables kept: the kept frames, the one entering, and slack.
 const CACHE_TABLES: usize = CACHED_FRAMES + 2;
 /// Entries per table; a full table is emptied and refilled (recent poses are the ones reused).
-const CACHE_ENTRIES: usize = 8192;
+const CACHE_ENTRIES: usize = 4096;
 /// Candidates scored in one parallel pass at most: the 3⁶ neighbourhood or a 15³ rotation grid.
 const MAX_CANDIDATES: usize = 15 * 15 * 15;
 
