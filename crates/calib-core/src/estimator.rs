@@ -291,6 +291,11 @@ impl EstimatorConfig {
             "coarse_grid_half" => self.coarse_grid_half = v as i32,
             "coarse_grid_step_deg" => self.coarse_grid_step_deg = v,
             "min_jump_m" => self.lidar.min_jump_m = v as f32,
+            "vertical_jump_rel" => self.lidar.vertical_jump_rel = v as f32,
+            "horizontal_jump_rel" => self.lidar.horizontal_jump_rel = v as f32,
+            "neighbour_rel" => self.lidar.neighbour_rel = v as f32,
+            "min_cluster_points" => self.lidar.min_cluster_points = v as usize,
+            "min_line_px" => self.lidar.min_line_px = v as f32,
             "full_weight_jump_m" => self.lidar.full_weight_jump_m = v as f32,
             "max_range_m" => self.lidar.max_range_m = v as f32,
             "min_vertical_span_deg" => self.lidar.min_vertical_span_deg = v as f32,
@@ -1430,6 +1435,8 @@ mod tests {
         let mut cfg = EstimatorConfig::default();
         cfg.set_pair("gate_z=6.5").expect("known key");
         assert_eq!(cfg.gate_z, 6.5);
+        cfg.set_pair("min_line_px=12").expect("known key");
+        assert_eq!(cfg.lidar.min_line_px, 12.0);
         assert_eq!(
             cfg.set_pair("gate_z"),
             Err(SetError::NotAPair("gate_z".into()))
