@@ -86,9 +86,25 @@ pub struct Searcher {
     grid: Vec<(Pose, f64)>,
     /// Per-frame scores already computed, one table per frame (by [`WindowFrame::id`]).
     cache: Vec<FrameCache>,
-    /// The scores of the candidates being evaluated that were not in the cache, per frame, with a
-    /// bit per frame saying which: entered into the cache once the parallel evaluation is done.
-    fresh: Vec<([f32; CACHED_FRAMES], u32)>,
+    /// Per candidate being evaluated, the scores that were not in the cache: entered into it once
+    /// the parallel evaluation is done.
+    fresh: Vec<Fresh>,
+}
+
+/// A candidate's key and the per-frame scores computed for it, bit `j` of `mask` for frame `j`.
+#[derive(Clone, Copy)]
+struct Fresh {
+    key: ScoreKey,
+    values: [f32; CACHED_FRAMES],
+    mask: u32,
+}
+
+impl Fresh {
+    const NONE: Fresh = Fresh {
+        key: ([0; 12], false),
+        values: [0.0; CACHED_FRAMES],
+        mask: 0,
+    };
 }
 
 /// A frame's scores by candidate projection and stage. A frame stays in the window (and the
@@ -176,7 +192,7 @@ impl Searcher {
                     scores: HashMap::with_capacity(CACHE_ENTRIES),
                 })
                 .collect(),
-            fresh: vec![([0.0; CACHED_FRAMES], 0); MAX_CANDIDATES],
+            fresh: vec![Fresh::NONE; MAX_CANDIDATES],
         }
     }
 
@@ -221,7 +237,7 @@ impl Searcher {
     }
 
     /// Window score of projection `p`, each frame's from its cache table when there; the scores
-    /// computed go to `fresh` (bit `j` of its mask for frame `j`). Summed in frame order as
+    /// computed go to `fresh`. Summed in frame order as
     /// [`Searcher::window_score`] does, so the result is the same bit for bit.
     fn cached_window_score(
         frames: &[&WindowFrame],
@@ -230,10 +246,11 @@ impl Searcher {
         p: &Projection,
         stage: Stage,
         alpha: f32,
-        fresh: &mut ([f32; CACHED_FRAMES], u32),
+        fresh: &mut Fresh,
     ) -> f64 {
         let key = score_key(p, stage);
-        fresh.1 = 0;
+        fresh.key = key;
+        fresh.mask = 0;
         frames
             .iter()
             .enumerate()
@@ -244,29 +261,18 @@ impl Searcher {
                 }
                 let v = f.score(p, stage, alpha);
                 if table.is_some() {
-                    fresh.0[j] = v;
-                    fresh.1 |= 1 << j;
+                    fresh.values[j] = v;
+                    fresh.mask |= 1 << j;
                 }
                 v as f64
             })
             .sum()
     }
 
-    /// Enter the fresh scores of candidates `range` (candidate `i` at `pose(i)`) into the cache.
-    fn remember(
-        &mut self,
-        k: &Intrinsics,
-        tables: &[Option<usize>; CACHED_FRAMES],
-        range: std::ops::Range<usize>,
-        pose: impl Fn(usize) -> Pose,
-        stage: Stage,
-    ) {
+    /// Enter the fresh scores of candidates `range` into the cache.
+    fn remember(&mut self, tables: &[Option<usize>; CACHED_FRAMES], range: std::ops::Range<usize>) {
         for i in range {
-            let (values, mask) = self.fresh[i];
-            if mask == 0 {
-                continue;
-            }
-            let key = score_key(&Projection::new(k, &pose(i)), stage);
+            let Fresh { key, values, mask } = self.fresh[i];
             for (j, table) in tables.iter().enumerate() {
                 if let Some(t) = table.filter(|_| mask & (1 << j) != 0) {
                     let scores = &mut self.cache[t].scores;
@@ -289,7 +295,6 @@ impl Searcher {
         alpha: f32,
     ) -> f64 {
         let tables = self.cache_tables(frames);
-        let mut fresh = ([0.0; CACHED_FRAMES], 0);
         let s = Self::cached_window_score(
             frames,
             &tables,
@@ -297,10 +302,9 @@ impl Searcher {
             &Projection::new(k, t),
             stage,
             alpha,
-            &mut fresh,
+            &mut self.fresh[0],
         );
-        self.fresh[0] = fresh;
-        self.remember(k, &tables, 0..1, |_| *t, stage);
+        self.remember(&tables, 0..1);
         s
     }
 
@@ -339,7 +343,7 @@ impl Searcher {
             .zip(poses.par_iter())
             .zip(offsets.par_iter())
             .for_each(|(((s, fresh), p), o)| {
-                fresh.1 = 0;
+                fresh.mask = 0;
                 *s = if frozen && o[3..].iter().any(|&v| v != 0) {
                     f64::NAN
                 } else if bounds.is_none_or(|b| b.contains(p)) {
@@ -349,9 +353,7 @@ impl Searcher {
                     f64::NEG_INFINITY
                 };
             });
-        let poses = std::mem::take(&mut self.poses);
-        self.remember(k, &tables, range, |i| poses[i], stage);
-        self.poses = poses;
+        self.remember(&tables, range);
     }
 
     /// Hill-climb from `start`: scan the neighbours in order, jump to the first better one and restart
@@ -487,15 +489,13 @@ impl Searcher {
         grid.par_iter_mut()
             .zip(self.fresh[..count].par_iter_mut())
             .for_each(|((p, s), fresh)| {
-                fresh.1 = 0;
+                fresh.mask = 0;
                 if bounds.contains(p) {
                     let p = Projection::new(k, p);
                     *s = Self::cached_window_score(frames, &tables, cache, &p, stage, alpha, fresh);
                 }
             });
-        let grid = std::mem::take(&mut self.grid);
-        self.remember(k, &tables, 0..count, |i| grid[i].0, stage);
-        self.grid = grid;
+        self.remember(&tables, 0..count);
         self.grid
             .iter()
             .cloned()
