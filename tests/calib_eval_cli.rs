@@ -83,6 +83,7 @@ fn assert_update_sources_add_up(frames: &[serde_json::Value], summary: &serde_js
         "repeated",
         "newest-frame",
         "newest-pair",
+        "odometry-jump",
         "refinement",
     ];
     let mut expect = std::collections::BTreeMap::<&str, (u64, u64, f64, f64)>::new();

@@ -66,8 +66,9 @@ fn a_half_degree_jump_mid_run_is_detected_and_corrected() {
         "no miscalibration detected after the jump: {:?}",
         &r.states[10..13]
     );
-    // …and mostly corrected within five. Measured: the newest-frame path takes the 0.5° jump to
-    // 0.27° on the worst axis on the jump's own frame; later updates keep it within 0.28°.
+    // …and mostly corrected within five. Measured: the odometry proposal takes the 0.5° jump to
+    // 0.26° on the worst axis on the jump's own frame; later updates keep it within 0.26° (the
+    // image-only newest-frame path, `odometry_jump_deg=0`: 0.27° and 0.28°).
     let after = r.errors[15..]
         .iter()
         .map(|e| e.max_axis_deg())

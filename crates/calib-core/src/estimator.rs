@@ -121,6 +121,19 @@ pub struct EstimatorConfig {
     /// evidence one frame alone did not have. 0: off, the default: on KITTI it gained 0.007° ± 0.004°
     /// over 48 protocol seeds for a quarter more search time at p99 (1.25° measured, see README).
     pub step_pair_max_deg: f64,
+    /// A LiDAR mount shift seen by the odometry: NDT's rotation between two scans departs from the
+    /// previous scan's motion (at the same velocity) by at least this much (degrees), where a
+    /// vehicle's motion changes smoothly (0.01–0.25° on KITTI 0013; the protocol's 0.87° steps give
+    /// 0.83–0.93°). The extrinsic that explains it is proposed to the newest-frame tests, which
+    /// decide it on the image. 0: off.
+    pub odometry_jump_deg: f64,
+    /// `step_z` for a shift the odometry proposed (`step_z_older` scaled alike): the jump is
+    /// evidence of its own, and a jump of the vehicle's (a bump) proposes an extrinsic the newest
+    /// frame does not prefer.
+    pub odometry_z: f64,
+    /// The newest frame's rotation climb from the proposal moves each axis by at most this much
+    /// (degrees): it corrects what the published extrinsic had wrong before the jump.
+    pub odometry_climb_deg: f64,
 }
 
 impl Default for EstimatorConfig {
@@ -174,6 +187,9 @@ impl Default for EstimatorConfig {
             step_evaluations: 500,
             step_max_deg: 0.75,
             step_pair_max_deg: 0.0,
+            odometry_jump_deg: 0.4,
+            odometry_z: 2.0,
+            odometry_climb_deg: 0.75,
         }
     }
 }
@@ -276,6 +292,9 @@ impl EstimatorConfig {
             "step_z_older" => self.step_z_older = v,
             "step_max_deg" => self.step_max_deg = v,
             "step_pair_max_deg" => self.step_pair_max_deg = v,
+            "odometry_jump_deg" => self.odometry_jump_deg = v,
+            "odometry_z" => self.odometry_z = v,
+            "odometry_climb_deg" => self.odometry_climb_deg = v,
             // The start step, with the smallest step a quarter of it.
             "fine_trans_step_m" => {
                 (self.fine_steps.trans, self.fine_min_steps.trans) = (v, v / 4.0)
@@ -356,16 +375,20 @@ pub enum UpdateSource {
     NewestFrame,
     /// The same test on the two newest frames together, the frame after the newest alone fell short.
     NewestPair,
+    /// A mount shift the LiDAR odometry saw (NDT's rotation departing from the vehicle's motion),
+    /// carried into the extrinsic and confirmed by the newest frame against the older ones.
+    OdometryJump,
     /// The rotation-only refinement over the frames since the last correction.
     Refinement,
 }
 
 impl UpdateSource {
-    pub const ALL: [UpdateSource; 5] = [
+    pub const ALL: [UpdateSource; 6] = [
         UpdateSource::Window,
         UpdateSource::Repeated,
         UpdateSource::NewestFrame,
         UpdateSource::NewestPair,
+        UpdateSource::OdometryJump,
         UpdateSource::Refinement,
     ];
 
@@ -375,6 +398,7 @@ impl UpdateSource {
             UpdateSource::Repeated => "repeated",
             UpdateSource::NewestFrame => "newest-frame",
             UpdateSource::NewestPair => "newest-pair",
+            UpdateSource::OdometryJump => "odometry-jump",
             UpdateSource::Refinement => "refinement",
         }
     }
@@ -390,6 +414,11 @@ pub enum LocalMapStatus {
         iterations: usize,
         step_m: f64,
         step_deg: f64,
+        /// NDT's motion departed from the previous scan's by a rotation of at least
+        /// `odometry_jump_deg`: `J = M_prev⁻¹ · M` (motions map a scan into the previous one's
+        /// coordinates). A LiDAR mount shift between the two scans looks like this; the extrinsic
+        /// after it is [`shifted_by_jump`].
+        jump: Option<Pose>,
     },
     /// Started afresh (first frame, time jump, failed registration).
     Reset(ResetReason),
@@ -532,6 +561,9 @@ impl Estimator {
                 last_stamp: None,
                 merged: LineCloud::with_capacity(per_scan * cfg.local_map_scans.max(1)),
                 max_gap_s: cfg.max_gap_s,
+                predicted: None,
+                jumped_last: false,
+                jump_rad: cfg.odometry_jump_deg.to_radians(),
             },
             frames,
             order: Vec::with_capacity(cfg.kept_frames()),
@@ -580,6 +612,7 @@ impl Estimator {
             s.valid = false;
         }
         self.local.last_stamp = None;
+        self.local.predicted = None;
         self.local.ndt.clear_target();
     }
 
@@ -700,6 +733,10 @@ impl Estimator {
             lidar,
             local_map,
         } = prepared;
+        let odometry_jump = match local_map {
+            LocalMapStatus::Registered { jump, .. } => jump,
+            LocalMapStatus::Reset(_) => None,
+        };
         let spare = self.spare;
         self.select_points(spare);
         self.row_start = self.highest_row(spare);
@@ -908,7 +945,19 @@ impl Estimator {
             self.pending = None;
         }
         let unconfirmed_before = std::mem::take(&mut self.shift_unconfirmed);
+        let hint = odometry_jump.map(|j| shifted_by_jump(&self.accepted, &j));
         if report.update.is_none() && self.cfg.step_z > 0.0 && n > 1 {
+            let hinted = hint.and_then(|h| {
+                hinted_shift(
+                    &mut self.searcher,
+                    &self.cfg,
+                    &kept[m - 1..],
+                    &window[..n - 1],
+                    &k,
+                    &h,
+                    &bounds,
+                )
+            });
             // The newest `frames` frames against the window's older ones, within `max_deg` per axis.
             let mut shift_in = |frames: usize, max_deg: f64| {
                 step_search(
@@ -924,8 +973,19 @@ impl Estimator {
                 )
             };
             let mut frames = 1;
-            let single = shift_in(frames, self.cfg.step_max_deg);
-            let mut found = single.shift.map(|p| (p, UpdateSource::NewestFrame));
+            let single = match hinted {
+                Some(p) => StepOutcome {
+                    proposed: true,
+                    shift: Some(p),
+                },
+                None => shift_in(frames, self.cfg.step_max_deg),
+            };
+            let source = if hinted.is_some() {
+                UpdateSource::OdometryJump
+            } else {
+                UpdateSource::NewestFrame
+            };
+            let mut found = single.shift.map(|p| (p, source));
             // Only after a shift the newest frame alone found but could not confirm: there the pair
             // has something to confirm, and it costs a second search.
             if found.is_none() && self.cfg.step_pair_max_deg > 0.0 && unconfirmed_before && n >= 3 {
@@ -1172,29 +1232,94 @@ fn step_search(
             shift: None,
         };
     }
+    StepOutcome {
+        proposed: true,
+        shift: shift_confirmed(cfg, newest, older, k, &fine.pose, &bounds.start, cfg.step_z)
+            .then_some(fine.pose),
+    }
+}
+
+/// The newest-frame tests of a shifted extrinsic against the published one: the newest frame(s)
+/// prefer it by `step_z` of their standard errors on both maps, and the older frames object by
+/// `step_z_older` of theirs.
+fn shift_confirmed(
+    cfg: &EstimatorConfig,
+    newest: &[&WindowFrame],
+    older: &[&WindowFrame],
+    k: &Intrinsics,
+    shifted: &Pose,
+    published: &Pose,
+    z: f64,
+) -> bool {
     // Gain of the shifted pose over the published one, and its standard error.
     let gain = |frames: &[&WindowFrame], stage| {
-        let (_, g, se) = window_gain(frames, k, &fine.pose, &bounds.start, stage, cfg.alpha, 0.0);
+        let (_, g, se) = window_gain(frames, k, shifted, published, stage, cfg.alpha, 0.0);
         (g, se)
     };
     let newest_prefers = |stage| {
         let (g, se) = gain(newest, stage);
-        g > cfg.step_z * se
+        g > z * se
     };
     let older_object = || {
         let (g, se) = gain(older, Stage::Fine);
-        -g > cfg.step_z_older * se
+        -g > z * cfg.step_z_older / cfg.step_z * se
     };
     // On the wide map too: a thin-map optimum the wide map disagrees with sits on a lucky few lines.
     // And a change, not a scene: the window's older frames must prefer the published extrinsic just
     // as clearly. A stretch of scene whose lines constrain one direction poorly (pitch against roll,
     // all points on one side) moves the optimum of several frames in a row the same way; a mount
     // shift splits the window.
-    StepOutcome {
-        proposed: true,
-        shift: (newest_prefers(Stage::Fine) && newest_prefers(Stage::Coarse) && older_object())
-            .then_some(fine.pose),
-    }
+    newest_prefers(Stage::Fine) && newest_prefers(Stage::Coarse) && older_object()
+}
+
+/// A motion over `ratio` times its duration at the same velocity (screw interpolation's first order:
+/// scaled rotation vector and translation; the motions compared are a fraction of a second).
+fn scaled(p: &Pose, ratio: f64) -> Pose {
+    Pose::from_parts(
+        (p.translation.vector * ratio).into(),
+        nalgebra::UnitQuaternion::from_scaled_axis(p.rotation.scaled_axis() * ratio),
+    )
+}
+
+/// The extrinsic after a mount jump `J` (see [`LocalMapStatus::Registered`]). `T · J` maps the scan
+/// after the jump as `T` mapped the one before (the vehicle's own motion cancels against the
+/// prediction). Only its rotation is kept, as a rotation about the camera's centre: `J`'s translation
+/// is mostly the vehicle's change of speed (centimetres), where a turning mount moves the LiDAR's
+/// centre by millimetres.
+pub fn shifted_by_jump(t: &Pose, j: &Pose) -> Pose {
+    let r = t.rotation * j.rotation * t.rotation.inverse();
+    Pose::from_parts(nalgebra::Translation3::identity(), r) * t
+}
+
+/// A shift the odometry proposes (`hinted`): a rotation climb from it on the newest frame's thin map
+/// (within `odometry_climb_deg`), then the newest-frame tests at `odometry_z`.
+fn hinted_shift(
+    searcher: &mut Searcher,
+    cfg: &EstimatorConfig,
+    newest: &[&WindowFrame],
+    older: &[&WindowFrame],
+    k: &Intrinsics,
+    hinted: &Pose,
+    bounds: &Bounds,
+) -> Option<Pose> {
+    let around = Bounds {
+        start: *hinted,
+        max_update_rot: cfg.odometry_climb_deg.to_radians(),
+        ..*bounds
+    };
+    // Taking the climb only where the newest frame prefers it to the proposal by 3 standard errors
+    // measured no better (0.171° against 0.166° on protocol seeds 1–48).
+    let pose = thin_rotation_climb(
+        searcher,
+        cfg,
+        newest,
+        k,
+        hinted,
+        cfg.step_evaluations,
+        &around,
+    )
+    .pose;
+    shift_confirmed(cfg, newest, older, k, &pose, &bounds.start, cfg.odometry_z).then_some(pose)
 }
 
 /// The coarse stage: the best rotation of a grid around the start, then the first-better climb on the
@@ -1317,6 +1442,12 @@ struct LocalMap {
     last_stamp: Option<f64>,
     merged: LineCloud,
     max_gap_s: f64,
+    /// The last motion taken for the vehicle's (a jump's is not): what the next one is compared to.
+    predicted: Option<(Pose, f64)>,
+    /// The last registration was a jump: the next one is taken as the vehicle's, whatever it is, so
+    /// a turn that begins never leaves a stale prediction behind.
+    jumped_last: bool,
+    jump_rad: f64,
 }
 
 impl LocalMap {
@@ -1334,6 +1465,8 @@ impl LocalMap {
             }
             self.odom = Pose::identity();
             self.motion = Pose::identity();
+            self.predicted = None;
+            self.jumped_last = false;
         }
         self.last_stamp = Some(stamp_s);
         self.ndt.set_target(scan.points);
@@ -1376,6 +1509,7 @@ impl LocalMap {
                 iterations,
                 step_m,
                 step_deg,
+                jump,
                 ..
             } => LocalMapStatus::Registered {
                 scans: merged_scans,
@@ -1383,6 +1517,7 @@ impl LocalMap {
                 iterations,
                 step_m,
                 step_deg,
+                jump,
             },
             r => r,
         };
@@ -1412,12 +1547,27 @@ impl LocalMap {
                 }
                 self.motion = r.transform;
                 self.odom *= r.transform;
+                // Constant velocity over the time between the scans: a dropped frame doubles the
+                // motion, which is no jump.
+                let predicted = self.predicted.map(|(p, dt_p)| scaled(&p, dt / dt_p));
+                let departure = predicted.map(|p| p.inverse() * r.transform);
+                let jump = departure.filter(|j| {
+                    self.jump_rad > 0.0 && !self.jumped_last && j.rotation.angle() >= self.jump_rad
+                });
+                // A jump is the mount's, not the vehicle's: the next scan is compared to the motion
+                // before it. (De-skewing the jump's scan with that motion too, instead of NDT's,
+                // measured no better: 0.162° against 0.157° on protocol seeds 1–24.)
+                if jump.is_none() {
+                    self.predicted = Some((r.transform, dt));
+                }
+                self.jumped_last = jump.is_some();
                 LocalMapStatus::Registered {
                     scans: 0,
                     match_ratio: r.match_ratio,
                     iterations: r.iterations,
                     step_m: step,
                     step_deg: r.transform.rotation.angle().to_degrees(),
+                    jump,
                 }
             }
             Err(NdtError::NoTarget) => LocalMapStatus::Reset(ResetReason::FirstScan),

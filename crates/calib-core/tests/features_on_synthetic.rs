@@ -289,3 +289,56 @@ fn invalid_scans_are_refused_without_changing_state() {
         calib_core::LocalMapStatus::Reset(calib_core::estimator::ResetReason::FirstScan)
     );
 }
+
+#[test]
+fn a_lidar_mount_jump_is_seen_by_the_odometry_and_carried_into_the_extrinsic() {
+    let world = SyntheticWorld::new(1);
+    let cfg = EstimatorConfig {
+        odometry_jump_deg: 0.4,
+        ..EstimatorConfig::default()
+    };
+    let mut est = Estimator::new(cfg, world.intrinsics, world.t_cam_lidar);
+    // The mount turns by 0.5° about every camera axis between scans 3 and 4 (0.87° in all).
+    let d = 0.5f64.to_radians();
+    let step = calib_core::geometry::delta_pose(&Delta::new(d, -d, d, 0.0, 0.0, 0.0));
+    let t_after = step * world.t_cam_lidar;
+    for i in 0..7 {
+        let f = world.frame(i);
+        let mut scan = f.scan.clone();
+        if i >= 4 {
+            calib_datasets::drift::apply_drift(&mut scan, &world.t_cam_lidar, &step);
+        }
+        let r = est
+            .update(
+                &f.image.view(),
+                &ScanView { points: &scan },
+                i as f64 * 0.1,
+                i as u64,
+            )
+            .expect("frame");
+        let calib_core::LocalMapStatus::Registered { jump, .. } = r.local_map else {
+            assert_eq!(i, 0, "frame {i} not registered: {:?}", r.local_map);
+            continue;
+        };
+        if i == 4 {
+            let j = jump.expect("the mount jump is seen on its own frame");
+            let carried = calib_core::estimator::shifted_by_jump(&world.t_cam_lidar, &j);
+            let e = calib_core::geometry::pose_delta(&(carried * t_after.inverse()));
+            // NDT on the synthetic street (ground removed, few structures) is looser than on KITTI,
+            // where the carried extrinsic of 30 protocol steps was within 0.14° per axis (mean 0.03°).
+            let (left, held) = (e.fixed_rows::<3>(0).norm(), 3f64.sqrt() * d);
+            assert!(
+                left < 0.5 * held,
+                "carried extrinsic {:.3}° from the truth, the held one {:.3}°",
+                left.to_degrees(),
+                held.to_degrees()
+            );
+            assert!(e.fixed_rows::<3>(3).norm() < 1e-9, "translation kept");
+        } else {
+            assert!(
+                jump.is_none(),
+                "frame {i}: a jump where the mount held: {jump:?}"
+            );
+        }
+    }
+}

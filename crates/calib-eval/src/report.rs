@@ -17,7 +17,7 @@ pub struct FrameRecord {
     pub stage: String,
     pub updated: bool,
     /// The test that published the change (`window`, `repeated`, `newest-frame`, `newest-pair`,
-    /// `refinement`), or null when the estimate was held.
+    /// `odometry-jump`, `refinement`), or null when the estimate was held.
     pub update: Option<String>,
     /// On a change: the mean per-axis rotation error (degrees) the replaced estimate has against this
     /// frame's truth, i.e. what holding it would have given.
