@@ -214,12 +214,18 @@ fn the_synthetic_demo_converges_through_three_processes() {
         "demo failed:\n{text}\n{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    // Before the drift frame the error is zero, right after it 1° per axis, at the end small.
+    // The drift (1° about each axis and 2 cm) reaches the replay's truth at frame 5: the error there is
+    // the whole drift, or, when the odometry proposal corrected the rotation on that frame (it sees
+    // the LiDAR's mount turn), the 2 cm it leaves alone. At the end it is small.
     let at_drift = text
         .lines()
         .find(|l| l.contains("frame     5 "))
         .unwrap_or_else(|| panic!("no line for frame 5:\n{text}"));
-    assert!(at_drift.contains("-1.000 +1.000 -1.000"), "{at_drift}");
+    assert!(at_drift.contains("trans 2.0 cm"), "{at_drift}");
+    assert!(
+        at_drift.contains("-1.000 +1.000 -1.000") || at_drift.contains("converged"),
+        "{at_drift}"
+    );
     let last = text
         .lines()
         .find(|l| l.contains("mean rotation error per axis over the last"))
