@@ -167,8 +167,8 @@ fn kitti_drift_run_publishes_changes_that_help() {
 }
 
 /// The newest-pair test (off by default) on the same run, the odometry off: it publishes, its
-/// changes help, and the others still do. Measured with `step_pair_max_deg = 1.25`: one newest-pair change, at frame 11,
-/// 0.912° → 0.167° geodesic; 20 of 24 changes better or within 0.1°, the worst +0.41° (the
+/// changes help, and the others still do. Measured with `step_pair_max_deg = 1.25`: one newest-pair
+/// change, at frame 11, 0.912° → 0.167° geodesic; 20 of 24 changes better or within 0.1°, the worst +0.41° (the
 /// refinement at frame 44 into the scene's second mode, roll +0.83° and pitch −0.38° from the truth,
 /// where the default run arrives too, through the window gate at frame 42).
 #[test]

@@ -945,16 +945,15 @@ impl Estimator {
             self.pending = None;
         }
         let unconfirmed_before = std::mem::take(&mut self.shift_unconfirmed);
-        let hint = odometry_jump.map(|j| shifted_by_jump(&self.accepted, &j));
         if report.update.is_none() && self.cfg.step_z > 0.0 && n > 1 {
-            let hinted = hint.and_then(|h| {
+            let hinted = odometry_jump.and_then(|j| {
                 hinted_shift(
                     &mut self.searcher,
                     &self.cfg,
                     &kept[m - 1..],
                     &window[..n - 1],
                     &k,
-                    &h,
+                    &shifted_by_jump(&self.accepted, &j),
                     &bounds,
                 )
             });
@@ -973,17 +972,18 @@ impl Estimator {
                 )
             };
             let mut frames = 1;
-            let single = match hinted {
-                Some(p) => StepOutcome {
-                    proposed: true,
-                    shift: Some(p),
-                },
-                None => shift_in(frames, self.cfg.step_max_deg),
-            };
-            let source = if hinted.is_some() {
-                UpdateSource::OdometryJump
-            } else {
-                UpdateSource::NewestFrame
+            let (single, source) = match hinted {
+                Some(p) => (
+                    StepOutcome {
+                        proposed: true,
+                        shift: Some(p),
+                    },
+                    UpdateSource::OdometryJump,
+                ),
+                None => (
+                    shift_in(frames, self.cfg.step_max_deg),
+                    UpdateSource::NewestFrame,
+                ),
             };
             let mut found = single.shift.map(|p| (p, source));
             // Only after a shift the newest frame alone found but could not confirm: there the pair
@@ -1234,14 +1234,22 @@ fn step_search(
     }
     StepOutcome {
         proposed: true,
-        shift: shift_confirmed(cfg, newest, older, k, &fine.pose, &bounds.start, cfg.step_z)
-            .then_some(fine.pose),
+        shift: shift_confirmed(
+            cfg,
+            newest,
+            older,
+            k,
+            &fine.pose,
+            &bounds.start,
+            (cfg.step_z, cfg.step_z_older),
+        )
+        .then_some(fine.pose),
     }
 }
 
 /// The newest-frame tests of a shifted extrinsic against the published one: the newest frame(s)
-/// prefer it by `step_z` of their standard errors on both maps, and the older frames object by
-/// `step_z_older` of theirs.
+/// prefer it by `z_newest` of their standard errors on both maps, and the older frames object by
+/// `z_older` of theirs.
 fn shift_confirmed(
     cfg: &EstimatorConfig,
     newest: &[&WindowFrame],
@@ -1249,7 +1257,7 @@ fn shift_confirmed(
     k: &Intrinsics,
     shifted: &Pose,
     published: &Pose,
-    z: f64,
+    (z_newest, z_older): (f64, f64),
 ) -> bool {
     // Gain of the shifted pose over the published one, and its standard error.
     let gain = |frames: &[&WindowFrame], stage| {
@@ -1258,11 +1266,11 @@ fn shift_confirmed(
     };
     let newest_prefers = |stage| {
         let (g, se) = gain(newest, stage);
-        g > z * se
+        g > z_newest * se
     };
     let older_object = || {
         let (g, se) = gain(older, Stage::Fine);
-        -g > z * cfg.step_z_older / cfg.step_z * se
+        -g > z_older * se
     };
     // On the wide map too: a thin-map optimum the wide map disagrees with sits on a lucky few lines.
     // And a change, not a scene: the window's older frames must prefer the published extrinsic just
@@ -1287,17 +1295,13 @@ fn scaled(p: &Pose, ratio: f64) -> Pose {
 /// is mostly the vehicle's change of speed (centimetres), where a turning mount moves the LiDAR's
 /// centre by millimetres.
 pub fn shifted_by_jump(t: &Pose, j: &Pose) -> Pose {
-    // Renormalised: a unit quaternion's inverse is its conjugate, so a norm off by ε comes out of
-    // this product off by 3ε, and an extrinsic carried across many jumps would stop being a rotation
-    // (measured: norm 0.66 after 50 jumps of a 1,080-frame replay, the translation 18 cm off).
-    let r = nalgebra::UnitQuaternion::new_normalize(
-        (t.rotation * j.rotation * t.rotation.inverse()).into_inner(),
-    );
-    let shifted = Pose::from_parts(nalgebra::Translation3::identity(), r) * t;
-    Pose::from_parts(
-        shifted.translation,
-        nalgebra::UnitQuaternion::new_normalize(shifted.rotation.into_inner()),
-    )
+    // From the renormalised rotation: a unit quaternion's inverse is its conjugate, so a norm off by
+    // ε comes out of `q · q_J · q⁻¹ · q` off by 3ε, and an extrinsic carried across many jumps stops
+    // being a rotation (measured: norm 0.66 after ~50 jumps of a 1,080-frame replay, the translation
+    // 27 cm off).
+    let q = nalgebra::UnitQuaternion::new_normalize(t.rotation.into_inner());
+    let r = q * j.rotation * q.inverse();
+    Pose::from_parts(nalgebra::Translation3::identity(), r) * Pose::from_parts(t.translation, q)
 }
 
 /// A shift the odometry proposes (`hinted`): a rotation climb from it on the newest frame's thin map
@@ -1328,7 +1332,17 @@ fn hinted_shift(
         &around,
     )
     .pose;
-    shift_confirmed(cfg, newest, older, k, &pose, &bounds.start, cfg.odometry_z).then_some(pose)
+    let z_older = cfg.odometry_z * cfg.step_z_older / cfg.step_z;
+    shift_confirmed(
+        cfg,
+        newest,
+        older,
+        k,
+        &pose,
+        &bounds.start,
+        (cfg.odometry_z, z_older),
+    )
+    .then_some(pose)
 }
 
 /// The coarse stage: the best rotation of a grid around the start, then the first-better climb on the
