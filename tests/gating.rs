@@ -141,17 +141,16 @@ fn kitti_drift_run_publishes_changes_that_help() {
     let n = src.len() * 3;
     let drift = Drift::paper(1, n as u64);
     let r = run(&src, &drift, n);
-    // Measured: 22 of 24 changes. The worst, +0.73° geodesic at frame 44 (consecutive windows), goes
-    // into the scene's second mode at drive frames 6–8 (roll +0.83°, pitch −0.40° from the truth):
-    // the image-only build went there too, through the window gate at frame 42, but from the drift
-    // step it had not yet corrected (0.66° → 0.90°), where this build had carried the extrinsic
-    // across the step at frame 40 (0.19°). The image-only paths' own bound is the 0.45° of the
-    // newest-pair run below, which runs with the odometry off.
-    assert_changes_help("KITTI paper protocol seed 1", &r, 0.8, 0.75);
+    // Measured: 19 of 20 changes; the worst +0.21° geodesic. Last round's build, whose refinement
+    // restarted at every step, had one of +0.73° (frame 44, into the scene's second mode at drive
+    // frames 6–8, where the image-only build goes too). The image-only paths' own bound is the
+    // 0.45° of the newest-pair run below, which runs with the odometry off.
+    assert_changes_help("KITTI paper protocol seed 1", &r, 0.8, 0.4);
     assert_each_source_helps("KITTI paper protocol seed 1", &r, 0.05);
     // The protocol turns the mount every 10 frames; the odometry sees each turn on its own frame
-    // and, with the image's confirmation, publishes it there. Measured: all 10 steps of seed 1
-    // (9 of 10 on seed 2), and nowhere else.
+    // and, with the image's confirmation, publishes it there. Measured: 9 of the 10 steps of seed 1
+    // (frame 10's proposal failed the newest-frame tests and the consecutive-window path corrected
+    // it at frame 14), and nowhere else; 678 of the 720 steps of protocol seeds 1–72.
     let caught: Vec<usize> = (0..n)
         .filter(|&k| r.sources[k] == Some(UpdateSource::OdometryJump))
         .collect();

@@ -3,7 +3,9 @@
 use nalgebra::Matrix6;
 
 use crate::geometry::{Delta, Intrinsics, Pose, Projection, perturb, pose_delta};
-use crate::image_features::{ImageConfig, ImageError, ImageFeatures, ImageStats, ImageView};
+use crate::image_features::{
+    ImageConfig, ImageError, ImageFeatures, ImageStats, ImageView, ScoreMap, ScoreMaps,
+};
 use crate::lidar_features::{
     LidarConfig, LidarFeatures, LidarStats, LineCloud, PointsSoA, ScanError, ScanView,
 };
@@ -83,11 +85,15 @@ pub struct EstimatorConfig {
     /// One update moves each rotation axis by at most this much (degrees): far from the current
     /// extrinsic, aliased line patterns (fence rails, window rows) outscore the truth.
     pub max_update_deg: f64,
-    /// Refinement over a longer causal window: the frames since the last correction (window gate or
-    /// newest-frame path; at most `refine_frames`, at least `refine_min_frames`). A 3-frame window's optimum
-    /// wanders by 0.1–0.4° with the scene; after a correction the gate holds wherever that one window
-    /// put it. The frames since then all saw the same mount, so their summed score pins it down
-    /// better. 0 frames: off.
+    /// Refinement over a longer causal window: the frames since the last change the image detected
+    /// (window gate or newest-frame path), carried across the jumps the odometry proposed (see
+    /// `refine_across_jumps`); at most `refine_frames`, at least `refine_min_frames`, and none
+    /// before the first correction. A 3-frame window's optimum wanders by 0.1–0.4° with the scene
+    /// (on KITTI 0013, a 20-frame stretch leans by up to +0.3° in roll); the frames since the change
+    /// all saw the same mount, so their summed score pins it down better. 18 frames (1.8 s at 10 Hz)
+    /// within `refine_frame_evaluations` 2,400: 0.147° over 72 protocol seeds, against 0.161° with 8
+    /// restarted at every step (36 frames and 7,200: 0.142°, at three times the search's p99).
+    /// 0 frames: off.
     pub refine_frames: usize,
     pub refine_min_frames: usize,
     /// A refinement must beat the published extrinsic by this many standard errors over those frames
@@ -134,6 +140,17 @@ pub struct EstimatorConfig {
     /// The newest frame's rotation climb from the proposal moves each axis by at most this much
     /// (degrees): it corrects what the published extrinsic had wrong before the jump.
     pub odometry_climb_deg: f64,
+    /// The refinement carries its frames across a mount jump the odometry proposed and the image
+    /// confirmed: their points are moved by the odometry's rotation (0.02–0.05° per axis from the
+    /// true step on KITTI), so the frames since the last image-detected change keep counting as
+    /// evidence about the mount. Off: the refinement restarts at every correction.
+    pub refine_across_jumps: bool,
+    /// The newest frame's climb from the odometry's proposal is published instead of the proposal
+    /// when that frame prefers it by this many standard errors (0: always). A single frame's optimum
+    /// is noisy: on KITTI the climb took the proposal's 0.09–0.20° mean error to 0.11–0.24° on most
+    /// step frames; but an extrinsic an alias holds gets out of it only by a climb the frame
+    /// clearly wants.
+    pub odometry_climb_z: f64,
 }
 
 impl Default for EstimatorConfig {
@@ -175,7 +192,7 @@ impl Default for EstimatorConfig {
             max_offset_deg: 8.0,
             max_offset_m: 0.25,
             max_update_deg: 1.25,
-            refine_frames: 8,
+            refine_frames: 18,
             refine_min_frames: 2,
             refine_z: 3.0,
             refine_max_deg: 0.5,
@@ -190,6 +207,8 @@ impl Default for EstimatorConfig {
             odometry_jump_deg: 0.4,
             odometry_z: 2.0,
             odometry_climb_deg: 0.75,
+            refine_across_jumps: true,
+            odometry_climb_z: 3.0,
         }
     }
 }
@@ -295,6 +314,8 @@ impl EstimatorConfig {
             "odometry_jump_deg" => self.odometry_jump_deg = v,
             "odometry_z" => self.odometry_z = v,
             "odometry_climb_deg" => self.odometry_climb_deg = v,
+            "refine_across_jumps" => self.refine_across_jumps = v != 0.0,
+            "odometry_climb_z" => self.odometry_climb_z = v,
             // The start step, with the smallest step a quarter of it.
             "fine_trans_step_m" => {
                 (self.fine_steps.trans, self.fine_min_steps.trans) = (v, v / 4.0)
@@ -510,8 +531,8 @@ pub struct Estimator {
     shift_unconfirmed: bool,
     image: ImageFeatures,
     local: LocalMap,
-    /// `window + 1` slots: the spare receives the incoming frame, so a featureless frame never evicts a
-    /// good one.
+    /// `kept_frames + 1` slots: the spare receives the incoming frame, so a featureless frame never
+    /// evicts a good one.
     frames: Vec<WindowFrame>,
     /// Slot indices of the kept frames, oldest first: the score window is the newest `window` of them,
     /// the refinement window the newest `epoch`.
@@ -520,6 +541,10 @@ pub struct Estimator {
     /// it included); 0 until the first correction: the initial extrinsic is trusted over the scene's
     /// optimum, which wanders with the scene by 0.1–0.3° even when nothing moved.
     epoch: usize,
+    /// How many of the newest kept frames saw the current mount as far as the estimator knows: since
+    /// the last change the image detected, carried across confirmed odometry jumps (see
+    /// `refine_across_jumps`). At least `epoch` once a correction was made.
+    mount_frames: usize,
     spare: usize,
     searcher: Searcher,
     /// The last [`WindowFrame::id`] given.
@@ -543,10 +568,20 @@ impl Estimator {
                 valid: false,
             })
             .collect();
+        // Wide maps for the frames the score window may hold and the spare only: the refinement's
+        // older frames are scored on the thin maps alone (see `pass_coarse_maps`).
         let frames = (0..cfg.kept_frames() + 1)
-            .map(|_| WindowFrame {
-                weighting: cfg.class_weighting,
-                ..WindowFrame::new(w, h, cfg.max_points_per_frame)
+            .map(|i| {
+                let mut f = WindowFrame {
+                    weighting: cfg.class_weighting,
+                    ..WindowFrame::new(0, 0, cfg.max_points_per_frame)
+                };
+                f.maps = if i <= cfg.coarse_frames() {
+                    ScoreMaps::new(w, h)
+                } else {
+                    ScoreMaps::fine_only(w, h)
+                };
+                f
             })
             .collect();
         Estimator {
@@ -568,6 +603,7 @@ impl Estimator {
             frames,
             order: Vec::with_capacity(cfg.kept_frames()),
             epoch: 0,
+            mount_frames: 0,
             spare: 0,
             searcher: Searcher::new(),
             next_frame_id: 0,
@@ -607,6 +643,7 @@ impl Estimator {
     pub fn reset(&mut self) {
         self.order.clear();
         self.epoch = 0;
+        self.mount_frames = 0;
         self.shift_unconfirmed = false;
         for s in &mut self.local.scans {
             s.valid = false;
@@ -777,9 +814,11 @@ impl Estimator {
                 .unwrap_or(spare);
         }
         self.order.push(spare);
+        self.pass_coarse_maps();
         if self.epoch > 0 {
             self.epoch = (self.epoch + 1).min(self.order.len());
         }
+        self.mount_frames = (self.mount_frames + 1).min(self.order.len());
         // The window restarts at a mount shift the newest frame detected: frames from before it saw
         // the old mount and are no evidence about the new one.
         let mut n = self.order.len().min(self.cfg.window.max(1));
@@ -939,21 +978,26 @@ impl Estimator {
                     published = after;
                     self.pending = None;
                     self.epoch = window.len();
+                    self.mount_frames = window.len();
                 }
             }
         } else {
             self.pending = None;
         }
         let unconfirmed_before = std::mem::take(&mut self.shift_unconfirmed);
+        // The mount's move the odometry saw, in the camera frame, when the image confirms it: the
+        // older frames are carried by it once the borrows of this search end.
+        let mut carry: Option<Pose> = None;
         if report.update.is_none() && self.cfg.step_z > 0.0 && n > 1 {
-            let hinted = odometry_jump.and_then(|j| {
+            let proposed = odometry_jump.map(|j| shifted_by_jump(&self.accepted, &j));
+            let hinted = proposed.and_then(|p| {
                 hinted_shift(
                     &mut self.searcher,
                     &self.cfg,
                     &kept[m - 1..],
                     &window[..n - 1],
                     &k,
-                    &shifted_by_jump(&self.accepted, &j),
+                    &p,
                     &bounds,
                 )
             });
@@ -1004,6 +1048,11 @@ impl Estimator {
                     alpha,
                     self.cfg.detection_steps,
                 );
+                if let (UpdateSource::OdometryJump, Some(p)) = (source, proposed) {
+                    carry = Some(p * self.accepted.inverse());
+                } else {
+                    self.mount_frames = newest.len();
+                }
                 self.accepted = shifted;
                 report.update = Some(source);
                 published = after;
@@ -1014,11 +1063,17 @@ impl Estimator {
             }
         }
         let epoch = self.epoch.min(m);
+        let span = if self.cfg.refine_across_jumps {
+            self.mount_frames.clamp(epoch, m)
+        } else {
+            epoch
+        };
         if report.update.is_none()
             && self.cfg.refine_frames > 0
-            && epoch >= self.cfg.refine_min_frames
+            && epoch > 0
+            && span >= self.cfg.refine_min_frames
         {
-            let long = &kept[m - epoch..];
+            let long = &kept[m - span..];
             if let Some(refined) = refine(&mut self.searcher, &self.cfg, long, window, &k, &bounds)
             {
                 let after = self.searcher.neighbourhood(
@@ -1053,7 +1108,56 @@ impl Estimator {
         report.extrinsic = self.accepted;
         report.confidence = self.confidence;
         report.covariance = self.covariance;
+        match carry {
+            Some(l) if self.cfg.refine_across_jumps => self.carry_older_frames(&l),
+            Some(_) => self.mount_frames = 1,
+            None => {}
+        }
         report
+    }
+
+    /// Move the points of every kept frame but the newest by the mount's move `l` (a rotation about
+    /// the camera's centre, in the camera frame), so that the published extrinsic projects them as
+    /// the one before the move did. Exact at the published extrinsic; at a candidate `δ` away the
+    /// error is of the order of `|δ|·|l|` (0.01° for a 0.5° refinement across a 0.9° step).
+    fn carry_older_frames(&mut self, l: &Pose) {
+        let c = carried(&self.accepted, l).to_homogeneous().cast::<f32>();
+        let Some((_, older)) = self.order.split_last() else {
+            return;
+        };
+        for &i in older {
+            let frame = &mut self.frames[i];
+            for cloud in [&mut frame.horizontal, &mut frame.vertical] {
+                for j in 0..cloud.len() {
+                    let (x, y, z) = (cloud.x[j], cloud.y[j], cloud.z[j]);
+                    cloud.x[j] = c[(0, 0)] * x + c[(0, 1)] * y + c[(0, 2)] * z + c[(0, 3)];
+                    cloud.y[j] = c[(1, 0)] * x + c[(1, 1)] * y + c[(1, 2)] * z + c[(1, 3)];
+                    cloud.z[j] = c[(2, 0)] * x + c[(2, 1)] * y + c[(2, 2)] * z + c[(2, 3)];
+                }
+            }
+            // New contents for the score cache.
+            self.next_frame_id += 1;
+            frame.id = self.next_frame_id;
+        }
+    }
+
+    /// Only the newest `coarse_frames` kept frames are scored on the wide maps; the spare, which
+    /// receives the next image, takes its wide maps from an older frame when it has none (a buffer
+    /// moves, nothing is allocated or copied).
+    fn pass_coarse_maps(&mut self) {
+        let has = |f: &WindowFrame| !f.maps.coarse[0].is_empty();
+        if has(&self.frames[self.spare]) {
+            return;
+        }
+        let newest = &self.order[self.order.len().saturating_sub(self.cfg.coarse_frames())..];
+        let spare = self.spare;
+        if let Some(donor) = (0..self.frames.len())
+            .find(|&i| i != spare && !newest.contains(&i) && has(&self.frames[i]))
+        {
+            let empty = [ScoreMap::empty(), ScoreMap::empty()];
+            let coarse = std::mem::replace(&mut self.frames[donor].maps.coarse, empty);
+            self.frames[spare].maps.coarse = coarse;
+        }
     }
 
     /// The smallest image row (less the margin) any line point of frame `slot` projects to.
@@ -1138,11 +1242,17 @@ fn thin_rotation_climb(
     )
 }
 
-/// Frames the estimator keeps at most (the score window and the refinement window).
-const MAX_KEPT: usize = 16;
+/// Frames the estimator keeps at most (the score window and the refinement window). Only the score
+/// window's keep wide maps (3.7 MB per frame at 1242×375), every kept frame its thin ones (3.7 MB).
+const MAX_KEPT: usize = 40;
 
 impl EstimatorConfig {
     /// Frames kept for the score and refinement windows.
+    /// Frames that may be scored on the wide maps: the score window's.
+    fn coarse_frames(&self) -> usize {
+        self.window.clamp(1, MAX_KEPT)
+    }
+
     fn kept_frames(&self) -> usize {
         self.window.max(self.refine_frames).clamp(1, MAX_KEPT)
     }
@@ -1304,8 +1414,16 @@ pub fn shifted_by_jump(t: &Pose, j: &Pose) -> Pose {
     Pose::from_parts(nalgebra::Translation3::identity(), r) * Pose::from_parts(t.translation, q)
 }
 
+/// The move of a frame's LiDAR points that lets `published` project them as `l⁻¹ · published`
+/// did: the extrinsic before the mount's move `l` (see [`Estimator::carry_older_frames`]).
+fn carried(published: &Pose, l: &Pose) -> Pose {
+    published.inverse() * l.inverse() * published
+}
+
 /// A shift the odometry proposes (`hinted`): a rotation climb from it on the newest frame's thin map
-/// (within `odometry_climb_deg`), then the newest-frame tests at `odometry_z`.
+/// (within `odometry_climb_deg`), then the newest-frame tests at `odometry_z`. When they pass, the
+/// climb's pose if the newest frame prefers it to the proposal by `odometry_climb_z`, else the
+/// proposal.
 fn hinted_shift(
     searcher: &mut Searcher,
     cfg: &EstimatorConfig,
@@ -1320,8 +1438,9 @@ fn hinted_shift(
         max_update_rot: cfg.odometry_climb_deg.to_radians(),
         ..*bounds
     };
-    // Taking the climb only where the newest frame prefers it to the proposal by 3 standard errors
-    // measured no better (0.171° against 0.166° on protocol seeds 1–48).
+    // The climb also decides the test: the proposal carries the published extrinsic's error, and
+    // the newest frame's preference for it over the published one is weaker (tested as it is, at 2
+    // standard errors: 0.183° against 0.157° on protocol seeds 1–24).
     let pose = thin_rotation_climb(
         searcher,
         cfg,
@@ -1342,7 +1461,14 @@ fn hinted_shift(
         &bounds.start,
         (cfg.odometry_z, z_older),
     )
-    .then_some(pose)
+    .then(|| {
+        let (_, g, se) = window_gain(newest, k, &pose, hinted, Stage::Fine, cfg.alpha, 0.0);
+        if g > cfg.odometry_climb_z * se {
+            pose
+        } else {
+            *hinted
+        }
+    })
 }
 
 /// The coarse stage: the best rotation of a grid around the start, then the first-better climb on the
@@ -1602,6 +1728,29 @@ impl LocalMap {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn carried_frames_project_under_the_proposal_as_under_the_extrinsic_before_the_jump() {
+        let before = Pose::from_parts(
+            nalgebra::Translation3::new(0.06, -0.08, -0.27),
+            nalgebra::UnitQuaternion::from_euler_angles(-1.58, 0.01, -1.56),
+        );
+        let jump = Pose::from_parts(
+            nalgebra::Translation3::new(0.3, 0.01, 0.0),
+            nalgebra::UnitQuaternion::from_euler_angles(0.009, -0.008, 0.011),
+        );
+        let after = shifted_by_jump(&before, &jump);
+        let l = after * before.inverse();
+        let c = carried(&after, &l);
+        for p in [[5.0, 1.0, -1.2], [12.0, -4.0, 0.3], [30.0, 8.0, 2.0]] {
+            let x = nalgebra::Point3::new(p[0], p[1], p[2]);
+            let old = before * x;
+            let new = after * (c * x);
+            assert!((old - new).norm() < 1e-9, "{old} against {new}");
+            // The jump did move the projection: without the carry the points land elsewhere.
+            assert!((old - after * x).norm() > 1e-3);
+        }
+    }
 
     #[test]
     fn an_extrinsic_carried_across_many_jumps_stays_rigid() {

@@ -138,6 +138,20 @@ impl ScoreMap {
         }
     }
 
+    /// No map: every lookup scores 0. Holds no memory (a frame that is no longer scored on this
+    /// stage passes its buffer on).
+    pub fn empty() -> Self {
+        ScoreMap {
+            width: 0,
+            height: 0,
+            data: Vec::new(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.data.is_empty()
+    }
+
     /// Bilinear lookup with pixel centres at integer coordinates; 0 outside the image.
     #[inline(always)]
     pub fn sample(&self, u: f32, v: f32) -> f32 {
@@ -178,6 +192,14 @@ impl ScoreMaps {
         ScoreMaps {
             coarse: m(),
             fine: m(),
+        }
+    }
+
+    /// The fine maps only; the coarse ones are [`ScoreMap::empty`].
+    pub fn fine_only(width: usize, height: usize) -> Self {
+        ScoreMaps {
+            coarse: [ScoreMap::empty(), ScoreMap::empty()],
+            fine: [ScoreMap::new(width, height), ScoreMap::new(width, height)],
         }
     }
 }

@@ -96,7 +96,7 @@ pub struct Searcher {
 struct Fresh {
     key: ScoreKey,
     values: [f32; CACHED_FRAMES],
-    mask: u32,
+    mask: u64,
 }
 
 impl Fresh {
@@ -124,8 +124,9 @@ fn score_key(p: &Projection, stage: Stage) -> ScoreKey {
     (p.m.map(f32::to_bits), stage == Stage::Fine)
 }
 
-/// Frames a search may cache (the estimator keeps at most 16); frames beyond are scored afresh.
-const CACHED_FRAMES: usize = 16;
+/// Frames a search may cache (the estimator keeps at most 40: a score window and a refinement
+/// window of 36); frames beyond are scored afresh. At most 64 (`Fresh::mask`).
+const CACHED_FRAMES: usize = 40;
 /// Tables kept: the kept frames, the one entering, and slack.
 const CACHE_TABLES: usize = CACHED_FRAMES + 2;
 /// Entries per table; a full table is emptied and refilled (recent poses are the ones reused).
@@ -274,7 +275,7 @@ impl Searcher {
         for i in range {
             let Fresh { key, values, mask } = self.fresh[i];
             for (j, table) in tables.iter().enumerate() {
-                if let Some(t) = table.filter(|_| mask & (1 << j) != 0) {
+                if let Some(t) = table.filter(|_| mask & (1u64 << j) != 0) {
                     let scores = &mut self.cache[t].scores;
                     if scores.len() >= CACHE_ENTRIES {
                         scores.clear();
