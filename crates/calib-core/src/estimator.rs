@@ -571,17 +571,14 @@ impl Estimator {
         // Wide maps for the frames the score window may hold and the spare only: the refinement's
         // older frames are scored on the thin maps alone (see `pass_coarse_maps`).
         let frames = (0..cfg.kept_frames() + 1)
-            .map(|i| {
-                let mut f = WindowFrame {
-                    weighting: cfg.class_weighting,
-                    ..WindowFrame::new(0, 0, cfg.max_points_per_frame)
-                };
-                f.maps = if i <= cfg.coarse_frames() {
+            .map(|i| WindowFrame {
+                maps: if i <= cfg.coarse_frames() {
                     ScoreMaps::new(w, h)
                 } else {
                     ScoreMaps::fine_only(w, h)
-                };
-                f
+                },
+                weighting: cfg.class_weighting,
+                ..WindowFrame::new(0, 0, cfg.max_points_per_frame)
             })
             .collect();
         Estimator {
@@ -1048,10 +1045,11 @@ impl Estimator {
                     alpha,
                     self.cfg.detection_steps,
                 );
-                if let (UpdateSource::OdometryJump, Some(p)) = (source, proposed) {
-                    carry = Some(p * self.accepted.inverse());
-                } else {
-                    self.mount_frames = newest.len();
+                match (source, proposed) {
+                    (UpdateSource::OdometryJump, Some(p)) if self.cfg.refine_across_jumps => {
+                        carry = Some(p * self.accepted.inverse());
+                    }
+                    _ => self.mount_frames = newest.len(),
                 }
                 self.accepted = shifted;
                 report.update = Some(source);
@@ -1063,11 +1061,8 @@ impl Estimator {
             }
         }
         let epoch = self.epoch.min(m);
-        let span = if self.cfg.refine_across_jumps {
-            self.mount_frames.clamp(epoch, m)
-        } else {
-            epoch
-        };
+        // Without `refine_across_jumps`, every correction resets `mount_frames` with `epoch`.
+        let span = self.mount_frames.clamp(epoch, m);
         if report.update.is_none()
             && self.cfg.refine_frames > 0
             && epoch > 0
@@ -1108,10 +1103,8 @@ impl Estimator {
         report.extrinsic = self.accepted;
         report.confidence = self.confidence;
         report.covariance = self.covariance;
-        match carry {
-            Some(l) if self.cfg.refine_across_jumps => self.carry_older_frames(&l),
-            Some(_) => self.mount_frames = 1,
-            None => {}
+        if let Some(l) = carry {
+            self.carry_older_frames(&l);
         }
         report
     }
@@ -1247,12 +1240,12 @@ fn thin_rotation_climb(
 const MAX_KEPT: usize = 40;
 
 impl EstimatorConfig {
-    /// Frames kept for the score and refinement windows.
     /// Frames that may be scored on the wide maps: the score window's.
     fn coarse_frames(&self) -> usize {
         self.window.clamp(1, MAX_KEPT)
     }
 
+    /// Frames kept for the score and refinement windows.
     fn kept_frames(&self) -> usize {
         self.window.max(self.refine_frames).clamp(1, MAX_KEPT)
     }

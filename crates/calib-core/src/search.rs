@@ -124,8 +124,8 @@ fn score_key(p: &Projection, stage: Stage) -> ScoreKey {
     (p.m.map(f32::to_bits), stage == Stage::Fine)
 }
 
-/// Frames a search may cache (the estimator keeps at most 40: a score window and a refinement
-/// window of 36); frames beyond are scored afresh. At most 64 (`Fresh::mask`).
+/// Frames a search may cache (the estimator keeps at most 40); frames beyond are scored afresh. At
+/// most 64 (`Fresh::mask`).
 const CACHED_FRAMES: usize = 40;
 /// Tables kept: the kept frames, the one entering, and slack.
 const CACHE_TABLES: usize = CACHED_FRAMES + 2;
@@ -263,7 +263,7 @@ impl Searcher {
                 let v = f.score(p, stage, alpha);
                 if table.is_some() {
                     fresh.values[j] = v;
-                    fresh.mask |= 1 << j;
+                    fresh.mask |= 1u64 << j;
                 }
                 v as f64
             })
