@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use calib_ipc::producer::{ProducerConfig, SensorProducer};
-use calib_ipc::sensors::{SensorSubscriber, drain};
+use calib_ipc::sensors::{FrameSubscribers, SensorListeners, drain};
 use calib_ipc::services::Opener;
 use calib_ipc::{Prefix, now_ns};
 use calib_msgs::PIXEL_GRAY8;
@@ -208,7 +208,8 @@ fn ice_receiver(args: &Args) -> Result<()> {
     let prefix = Prefix::new(args.endpoint.as_deref().context("--endpoint")?)?;
     let setup = calib_ipc::setup::node(&prefix, "transport-bench-recv")?;
     let opener = Opener::new(&setup.node, &setup.config, &prefix);
-    let subs = SensorSubscriber::new(&opener)?;
+    let subs = SensorListeners::new(&opener)?;
+    let frames = FrameSubscribers::new(&subs)?;
     let ws = WaitSetBuilder::new()
         .create::<calib_ipc::Ipc>()
         .map_err(|e| anyhow::anyhow!("{e:?}"))?;
@@ -224,7 +225,7 @@ fn ice_receiver(args: &Args) -> Result<()> {
     ws.wait_and_process(|id| {
         if id.has_event_from(&guard) {
             drain(&subs.camera_events);
-            while let Ok(Some(s)) = subs.camera.receive() {
+            while let Ok(Some(s)) = frames.camera.receive() {
                 let t = now_ns();
                 let sent = s.user_header().publish_stamp_ns;
                 let m = match check(s.payload(), &pat) {

@@ -203,6 +203,13 @@ impl SensorProducer {
         )
     }
 
+    /// Hand the camera info to consumers that joined since it was sent, before any frame does it
+    /// (a producer waiting for its consumers).
+    pub fn serve_late_joiners(&self) {
+        // Nothing to do on failure: the next frame retries the connection.
+        let _ = self.info.publisher.update_connections();
+    }
+
     /// Publish the camera intrinsics (kept as the latest value for late joiners).
     pub fn publish_camera_info(&mut self, info: CameraInfo) -> Result<(), PublishError> {
         const S: &str = services::CAMERA_INFO;

@@ -6,20 +6,29 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::sample::Sample;
 
 use crate::producer::ConnectError;
-use crate::services::{EVENT_NOTIFIER_DEAD, Opener, SENSOR_BUFFER};
+use crate::services::{CameraFrames, EVENT_NOTIFIER_DEAD, LidarScans, Opener, SENSOR_BUFFER};
 use crate::setup::Ipc;
 
 pub type CameraSample = Sample<Ipc, [u8], CameraFrameHeader>;
 pub type ScanSample = Sample<Ipc, [LidarPoint], LidarScanHeader>;
 
-/// Subscribers and listeners of one camera–LiDAR pair plus its camera info.
-pub struct SensorSubscriber {
-    pub camera: Subscriber<Ipc, [u8], CameraFrameHeader>,
+/// The services of one camera–LiDAR pair, opened (so a schema mismatch shows at start), with the
+/// camera info subscriber and the listeners: what a consumer needs before it can process frames.
+pub struct SensorListeners {
+    camera_frames: CameraFrames,
+    lidar_scans: LidarScans,
     pub camera_events: Listener<Ipc>,
-    pub lidar: Subscriber<Ipc, [LidarPoint], LidarScanHeader>,
     pub lidar_events: Listener<Ipc>,
     pub info: Subscriber<Ipc, CameraInfo, ()>,
     pub info_events: Listener<Ipc>,
+}
+
+/// The frame subscribers of the pair, created after [`SensorListeners`]: a consumer that joins
+/// the frame streams only once it can process them (its buffers sized for the camera info) lets a
+/// producer that waits for subscribers hold its first frame until then.
+pub struct FrameSubscribers {
+    pub camera: Subscriber<Ipc, [u8], CameraFrameHeader>,
+    pub lidar: Subscriber<Ipc, [LidarPoint], LidarScanHeader>,
 }
 
 /// What draining a listener found.
@@ -43,40 +52,50 @@ pub fn drain(listener: &Listener<Ipc>) -> Drained {
     d
 }
 
-impl SensorSubscriber {
+impl SensorListeners {
     pub fn new(opener: &Opener<'_>) -> Result<Self, ConnectError> {
-        let cam = opener.camera_frames()?;
-        let lid = opener.lidar_scans()?;
+        let camera_frames = opener.camera_frames()?;
+        let lidar_scans = opener.lidar_scans()?;
         let info = opener.camera_info()?;
-        let ev = |name| opener.events(name);
-        Ok(SensorSubscriber {
-            camera: cam
-                .subscriber_builder()
-                .buffer_size(SENSOR_BUFFER)
-                .create()
-                .map_err(|e| ConnectError::port(services::CAMERA_FRAMES, &e))?,
-            camera_events: ev(services::CAMERA_FRAMES)?
+        let listener = |name| {
+            opener
+                .events(name)?
                 .listener_builder()
                 .create()
-                .map_err(|e| ConnectError::port(services::CAMERA_FRAMES, &e))?,
-            lidar: lid
-                .subscriber_builder()
-                .buffer_size(SENSOR_BUFFER)
-                .create()
-                .map_err(|e| ConnectError::port(services::LIDAR_SCANS, &e))?,
-            lidar_events: ev(services::LIDAR_SCANS)?
-                .listener_builder()
-                .create()
-                .map_err(|e| ConnectError::port(services::LIDAR_SCANS, &e))?,
+                .map_err(|e| ConnectError::port(name, &e))
+        };
+        Ok(SensorListeners {
+            camera_frames,
+            lidar_scans,
+            camera_events: listener(services::CAMERA_FRAMES)?,
+            lidar_events: listener(services::LIDAR_SCANS)?,
             info: info
                 .subscriber_builder()
+                // Only the newest camera info matters.
                 .buffer_size(1)
                 .create()
                 .map_err(|e| ConnectError::port(services::CAMERA_INFO, &e))?,
-            info_events: ev(services::CAMERA_INFO)?
-                .listener_builder()
+            info_events: listener(services::CAMERA_INFO)?,
+        })
+    }
+}
+
+impl FrameSubscribers {
+    pub fn new(services: &SensorListeners) -> Result<Self, ConnectError> {
+        Ok(FrameSubscribers {
+            camera: services
+                .camera_frames
+                .subscriber_builder()
+                // Newest plus one: see SENSOR_BUFFER.
+                .buffer_size(SENSOR_BUFFER)
                 .create()
-                .map_err(|e| ConnectError::port(services::CAMERA_INFO, &e))?,
+                .map_err(|e| ConnectError::port(services::CAMERA_FRAMES, &e))?,
+            lidar: services
+                .lidar_scans
+                .subscriber_builder()
+                .buffer_size(SENSOR_BUFFER)
+                .create()
+                .map_err(|e| ConnectError::port(services::LIDAR_SCANS, &e))?,
         })
     }
 }

@@ -5,8 +5,13 @@
 //! frames by stamp; one worker thread owns the estimator (whose stages use the rayon pool) and the
 //! extrinsics publisher. Between them is a one-job inbox: a newer pair displaces a queued one
 //! (drop-oldest, counted). Samples move to the worker as they are; their payloads are never copied.
+//!
+//! The daemon joins the frame streams only once the worker has built its estimator for the camera
+//! info (a few hundred ms, seconds on a VM touching fresh memory): a producer that waits for
+//! subscribers then holds its first frame until the daemon can process it.
 
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -15,7 +20,7 @@ use calib_core::geometry::{Intrinsics, pose_from_row_major, pose_to_row_major};
 use calib_core::{CalibrationState, Estimator, EstimatorConfig, ImageView, PixelFormat, Pose};
 use calib_core::{ScanView, UpdateError};
 use calib_ipc::extrinsics::{ExtrinsicsPublisher, frame_name};
-use calib_ipc::sensors::{CameraSample, ScanSample, SensorSubscriber, drain};
+use calib_ipc::sensors::{CameraSample, FrameSubscribers, ScanSample, SensorListeners, drain};
 use calib_ipc::services::Opener;
 use calib_ipc::{Prefix, now_ns, validate};
 use calib_msgs::{ALGORITHM_VERSION, CameraInfo, Extrinsics, PIXEL_GRAY8, SCHEMA_VERSION, state};
@@ -147,7 +152,7 @@ fn run(args: Args) -> Result<()> {
 
     let setup = calib_ipc::setup::node(&prefix, "calibrator-daemon")?;
     let opener = Opener::new(&setup.node, &setup.config, &prefix);
-    let sensors = SensorSubscriber::new(&opener)?;
+    let sensors = SensorListeners::new(&opener)?;
     let publisher = ExtrinsicsPublisher::new(&opener)?;
     tracing::info!(
         prefix = %prefix,
@@ -157,6 +162,7 @@ fn run(args: Args) -> Result<()> {
     );
 
     let inbox: Arc<Inbox<Job, CameraInfo>> = Arc::new(Inbox::default());
+    let estimator_ready = Arc::new(AtomicBool::new(false));
     let counters = Arc::new(Mutex::new(Counters {
         accepted_updates: 0,
         ..Default::default()
@@ -172,6 +178,7 @@ fn run(args: Args) -> Result<()> {
             accepted_before,
             state_path: state_path.clone(),
             prefix: prefix.to_string(),
+            estimator_ready: estimator_ready.clone(),
         };
         std::thread::Builder::new()
             .name("calib-worker".into())
@@ -179,7 +186,14 @@ fn run(args: Args) -> Result<()> {
             .context("starting the worker thread")?
     };
 
-    let result = main_loop(&setup.node, &sensors, &inbox, &counters, &dcfg);
+    let result = main_loop(
+        &setup.node,
+        &sensors,
+        &estimator_ready,
+        &inbox,
+        &counters,
+        &dcfg,
+    );
     inbox.stop();
     let latency = worker
         .join()
@@ -235,7 +249,8 @@ impl SeqTrack {
 
 fn main_loop(
     node: &Node<calib_ipc::Ipc>,
-    sensors: &SensorSubscriber,
+    sensors: &SensorListeners,
+    estimator_ready: &AtomicBool,
     inbox: &Inbox<Job, CameraInfo>,
     counters: &Mutex<Counters>,
     dcfg: &DaemonConfig,
@@ -266,6 +281,8 @@ fn main_loop(
     let mut last_input_ns = now_ns();
     let mut no_input_signalled = false;
     let timeout_ns = dcfg.input_timeout_ms * 1_000_000;
+    let mut frames: Option<FrameSubscribers> = None;
+    let mut subscribe_failed: Option<anyhow::Error> = None;
 
     let take_info = |info: &mut Option<CameraInfo>| {
         while let Ok(Some(s)) = sensors.info.receive() {
@@ -321,8 +338,29 @@ fn main_loop(
             }
             return CallbackProgression::Continue;
         };
+        if frames.is_none() {
+            if !estimator_ready.load(Ordering::Acquire) {
+                return CallbackProgression::Continue;
+            }
+            match FrameSubscribers::new(sensors) {
+                Ok(f) => {
+                    tracing::info!("estimator ready; subscribed to the camera and LiDAR streams");
+                    frames = Some(f);
+                    // The input timeout runs from here: no frame could arrive before.
+                    last_input_ns = now_ns();
+                }
+                Err(e) => {
+                    subscribe_failed =
+                        Some(anyhow::Error::new(e).context("subscribing to the frames"));
+                    return CallbackProgression::Stop;
+                }
+            }
+        }
+        let Some(f) = frames.as_ref() else {
+            return CallbackProgression::Continue;
+        };
         loop {
-            match sensors.camera.receive() {
+            match f.camera.receive() {
                 Ok(Some(s)) => {
                     bump(counters, |c| c.camera_frames_received += 1);
                     last_input_ns = now_ns();
@@ -363,7 +401,7 @@ fn main_loop(
             }
         }
         loop {
-            match sensors.lidar.receive() {
+            match f.lidar.receive() {
                 Ok(Some(s)) => {
                     bump(counters, |c| c.scans_received += 1);
                     last_input_ns = now_ns();
@@ -429,7 +467,7 @@ fn main_loop(
     waitset
         .wait_and_process(cb)
         .map_err(|e| anyhow::anyhow!("WaitSet failed: {e:?}"))?;
-    Ok(())
+    subscribe_failed.map_or(Ok(()), Err)
 }
 
 fn queue(inbox: &Inbox<Job, CameraInfo>, counters: &Mutex<Counters>, job: Job) {
@@ -450,6 +488,8 @@ struct WorkerCtx {
     accepted_before: u64,
     state_path: PathBuf,
     prefix: String,
+    /// Set once the first estimator is built: the main thread then joins the frame streams.
+    estimator_ready: Arc<AtomicBool>,
 }
 
 fn state_code(s: CalibrationState) -> u32 {
@@ -485,7 +525,8 @@ impl Outgoing {
             window_first_lidar_sequence: 0,
             source_publish_stamp_ns: 0,
             publish_stamp_ns: 0,
-            accepted_updates: 0,
+            // A resumed daemon counts on from its persisted updates, from its first message on.
+            accepted_updates: ctx.accepted_before,
         };
         set_pose(&mut msg, t);
         Outgoing { msg }
@@ -545,8 +586,16 @@ fn worker_loop(
             }
             Work::Info(i) => {
                 let current = est.as_ref().map_or(ctx.initial, |e| e.extrinsic());
+                let t0 = std::time::Instant::now();
                 let mut e = Estimator::new(ctx.ecfg.clone(), intrinsics(&i), ctx.initial);
                 e.set_extrinsic(current);
+                tracing::info!(
+                    ms = t0.elapsed().as_millis() as u64,
+                    width = i.width,
+                    height = i.height,
+                    "estimator built"
+                );
+                ctx.estimator_ready.store(true, Ordering::Release);
                 est = Some(e);
                 window.clear();
             }

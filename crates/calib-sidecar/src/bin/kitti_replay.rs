@@ -47,6 +47,7 @@ struct Args {
     #[arg(long, default_value = "calib")]
     prefix: String,
     /// Wait this long for a subscriber on both sensor services before the first frame (0: don't).
+    /// The calibrator daemon subscribes once it can process frames, so none is lost at start.
     #[arg(long, default_value_t = 10.0)]
     wait_subscribers: f64,
     /// Seconds between the camera info and the first frame (0: none); below the calibrator's 1 s
@@ -130,6 +131,9 @@ fn run(args: Args) -> Result<()> {
     if args.wait_subscribers > 0.0 {
         let deadline = Instant::now() + Duration::from_secs_f64(args.wait_subscribers);
         loop {
+            // A calibrator subscribes to the frames only once it has built its estimator for the
+            // camera info, which it must be handed first.
+            producer.serve_late_joiners();
             let (c, l) = producer.subscribers();
             if c > 0 && l > 0 {
                 break;
@@ -145,9 +149,9 @@ fn run(args: Args) -> Result<()> {
         }
     }
     if args.lead_in > 0.0 {
-        // The camera info again, now that the consumers are connected, then a pause: a calibrator
-        // sets its estimator up for the camera (a few hundred ms of allocation) before the first
-        // frame instead of while frames queue.
+        // The camera info again, then a pause: for consumers that subscribe before they are ready
+        // (or when nothing was waited for), set-up for the camera happens before the first frame
+        // instead of while frames queue.
         producer.publish_camera_info(info)?;
         std::thread::sleep(Duration::from_secs_f64(args.lead_in));
     }
