@@ -141,21 +141,23 @@ fn kitti_drift_run_publishes_changes_that_help() {
     let n = src.len() * 3;
     let drift = Drift::paper(1, n as u64);
     let r = run(&src, &drift, n);
-    // Measured: 19 of 20 changes; the worst +0.21° geodesic. Last round's build, whose refinement
-    // restarted at every step, had one of +0.73° (frame 44, into the scene's second mode at drive
-    // frames 6–8, where the image-only build goes too). The image-only paths' own bound is the
-    // 0.45° of the newest-pair run below, which runs with the odometry off.
+    // Measured: 21 of 21 changes; the worst +0.08° geodesic (last round 19 of 20, +0.21°; the round
+    // before, whose refinement restarted at every step, had one of +0.73°, into the scene's second
+    // mode at drive frames 6–8, where the image-only build goes too). The image-only paths' own
+    // bound is the 0.45° of the newest-pair run below, which runs with the odometry off.
     assert_changes_help("KITTI paper protocol seed 1", &r, 0.8, 0.4);
     assert_each_source_helps("KITTI paper protocol seed 1", &r, 0.05);
     // The protocol turns the mount every 10 frames; the odometry sees each turn on its own frame
-    // and, with the image's confirmation, publishes it there. Measured: 9 of the 10 steps of seed 1
-    // (frame 10's proposal failed the newest-frame tests and the consecutive-window path corrected
-    // it at frame 14), and nowhere else; 678 of the 720 steps of protocol seeds 1–72.
+    // and publishes it there unless the image objects. Measured: all 10 steps of seed 1, and nowhere
+    // else; 719 of the 720 steps of protocol seeds 1–72 (the last two frames later, deferred).
     let caught: Vec<usize> = (0..n)
         .filter(|&k| r.sources[k] == Some(UpdateSource::OdometryJump))
         .collect();
+    // A jump its own frame did not confirm may be published on one of the next
+    // `odometry_defer_frames`.
+    let defer = EstimatorConfig::default().odometry_defer_frames;
     assert!(
-        caught.iter().all(|k| k % 10 == 0),
+        caught.iter().all(|k| k % 10 <= defer),
         "odometry-jump changes off the protocol's steps: {caught:?}"
     );
     assert!(
@@ -166,10 +168,10 @@ fn kitti_drift_run_publishes_changes_that_help() {
 }
 
 /// The newest-pair test (off by default) on the same run, the odometry off: it publishes, its
-/// changes help, and the others still do. Measured with `step_pair_max_deg = 1.25`: one newest-pair
-/// change, at frame 11, 0.912° → 0.167° geodesic; 20 of 24 changes better or within 0.1°, the worst +0.41° (the
-/// refinement at frame 44 into the scene's second mode, roll +0.83° and pitch −0.38° from the truth,
-/// where the default run arrives too, through the window gate at frame 42).
+/// changes help, and the others still do. Measured with `step_pair_max_deg = 1.25`, this round's
+/// build: 24 of 26 changes better or within 0.1°, the worst +0.16° geodesic; an earlier round's
+/// build had one of +0.41° (the refinement at frame 44 into the scene's second mode, roll +0.83°
+/// and pitch −0.38° from the truth).
 #[test]
 fn kitti_newest_pair_publishes_changes_that_help() {
     let src = FrameSource::kitti_raw(&kitti_drive()).expect("KITTI drive");

@@ -131,26 +131,48 @@ pub struct EstimatorConfig {
     /// previous scan's motion (at the same velocity) by at least this much (degrees), where a
     /// vehicle's motion changes smoothly (0.01–0.25° on KITTI 0013; the protocol's 0.87° steps give
     /// 0.83–0.93°). The extrinsic that explains it is proposed to the newest-frame tests, which
-    /// decide it on the image. 0: off.
+    /// decide it on the image (see `odometry_trust_z` for when they fail). 0: off.
     pub odometry_jump_deg: f64,
     /// `step_z` for a shift the odometry proposed (`step_z_older` scaled alike): the jump is
     /// evidence of its own, and a jump of the vehicle's (a bump) proposes an extrinsic the newest
     /// frame does not prefer.
     pub odometry_z: f64,
     /// The newest frame's rotation climb from the proposal moves each axis by at most this much
-    /// (degrees): it corrects what the published extrinsic had wrong before the jump.
+    /// (degrees): it corrects what the published extrinsic had wrong before the jump. Near: the jump
+    /// itself is within 0.04° mean per axis of the true step on KITTI (protocol seeds 1–24), where
+    /// one frame's optimum wanders by 0.1–0.3°. Seeds 1–24 with the trust path: 0.75° 0.140°, 0.3°
+    /// 0.124°, 0.2° 0.117°, 0.1° 0.120°; but from an aliased first correction (seeds 46 and 61) only
+    /// a wide climb gets out, see `odometry_escape_deg`.
     pub odometry_climb_deg: f64,
     /// The refinement carries its frames across a mount jump the odometry proposed and the image
     /// confirmed: their points are moved by the odometry's rotation (0.02–0.05° per axis from the
     /// true step on KITTI), so the frames since the last image-detected change keep counting as
     /// evidence about the mount. Off: the refinement restarts at every correction.
     pub refine_across_jumps: bool,
+    /// A mount jump the odometry saw but its frame's image tests did not confirm is tested again on
+    /// up to this many later frames, with the frames since the jump together as the newest (the
+    /// mount did not move since, so their evidence adds up). 0: decided on the jump's frame alone
+    /// (seeds 1–24: 0.121° against 0.117° with 2; 3 seeds better with it, none worse).
+    pub odometry_defer_frames: usize,
     /// The newest frame's climb from the odometry's proposal is published instead of the proposal
     /// when that frame prefers it by this many standard errors (0: always). A single frame's optimum
     /// is noisy: on KITTI the climb took the proposal's 0.09–0.20° mean error to 0.11–0.24° on most
     /// step frames; but an extrinsic an alias holds gets out of it only by a climb the frame
     /// clearly wants.
     pub odometry_climb_z: f64,
+    /// When the climb fails the newest-frame tests, the proposal is published as it is if the newest
+    /// frame(s) prefer the published extrinsic to it by less than this many standard errors on the
+    /// thin map: the odometry is the better witness where the scene's lines mislead (0: off). On
+    /// KITTI drive frames 4–6 the newest frame scores an extrinsic 0.5° per axis off above the truth:
+    /// seed 11's proposal at frame 40, (−0.02°, −0.05°, −0.19°) off, failed the tests and the held
+    /// extrinsic, (−0.41°, −0.56°, −0.67°) off, stayed for five frames. A false jump (the vehicle's)
+    /// proposes an extrinsic the newest frame objects to by far: refused (unit test below).
+    pub odometry_trust_z: f64,
+    /// A wider climb from the proposal, up to this much per axis (degrees), replaces the near one
+    /// when the newest frame prefers it by `odometry_escape_z` standard errors: the way out of an
+    /// aliased extrinsic that the proposals would otherwise carry along (0: no wider climb).
+    pub odometry_escape_deg: f64,
+    pub odometry_escape_z: f64,
 }
 
 impl Default for EstimatorConfig {
@@ -206,9 +228,13 @@ impl Default for EstimatorConfig {
             step_pair_max_deg: 0.0,
             odometry_jump_deg: 0.4,
             odometry_z: 2.0,
-            odometry_climb_deg: 0.75,
+            odometry_climb_deg: 0.2,
             refine_across_jumps: true,
+            odometry_defer_frames: 2,
             odometry_climb_z: 3.0,
+            odometry_trust_z: 2.0,
+            odometry_escape_deg: 0.75,
+            odometry_escape_z: 2.0,
         }
     }
 }
@@ -315,7 +341,11 @@ impl EstimatorConfig {
             "odometry_z" => self.odometry_z = v,
             "odometry_climb_deg" => self.odometry_climb_deg = v,
             "refine_across_jumps" => self.refine_across_jumps = v != 0.0,
+            "odometry_defer_frames" => self.odometry_defer_frames = v as usize,
             "odometry_climb_z" => self.odometry_climb_z = v,
+            "odometry_trust_z" => self.odometry_trust_z = v,
+            "odometry_escape_deg" => self.odometry_escape_deg = v,
+            "odometry_escape_z" => self.odometry_escape_z = v,
             // The start step, with the smallest step a quarter of it.
             "fine_trans_step_m" => {
                 (self.fine_steps.trans, self.fine_min_steps.trans) = (v, v / 4.0)
@@ -529,6 +559,9 @@ pub struct Estimator {
     pending: Option<(Pose, usize)>,
     /// The newest frame alone found a shift last frame that its tests did not publish.
     shift_unconfirmed: bool,
+    /// A jump the odometry saw that no frame confirmed yet, and the kept frames since it (its own
+    /// included): tested again with the next frame (see `odometry_defer_frames`).
+    pending_jump: Option<(Pose, usize)>,
     image: ImageFeatures,
     local: LocalMap,
     /// `kept_frames + 1` slots: the spare receives the incoming frame, so a featureless frame never
@@ -614,6 +647,7 @@ impl Estimator {
             correcting: false,
             pending: None,
             shift_unconfirmed: false,
+            pending_jump: None,
             cfg,
         }
     }
@@ -642,6 +676,7 @@ impl Estimator {
         self.epoch = 0;
         self.mount_frames = 0;
         self.shift_unconfirmed = false;
+        self.pending_jump = None;
         for s in &mut self.local.scans {
             s.valid = false;
         }
@@ -769,7 +804,11 @@ impl Estimator {
         } = prepared;
         let odometry_jump = match local_map {
             LocalMapStatus::Registered { jump, .. } => jump,
-            LocalMapStatus::Reset(_) => None,
+            LocalMapStatus::Reset(_) => {
+                // The jump's frames and the ones after no longer join up.
+                self.pending_jump = None;
+                None
+            }
         };
         let spare = self.spare;
         self.select_points(spare);
@@ -982,22 +1021,38 @@ impl Estimator {
             self.pending = None;
         }
         let unconfirmed_before = std::mem::take(&mut self.shift_unconfirmed);
-        // The mount's move the odometry saw, in the camera frame, when the image confirms it: the
-        // older frames are carried by it once the borrows of this search end.
-        let mut carry: Option<Pose> = None;
+        // An unconfirmed jump is retried only while nothing else changed the extrinsic.
+        let pending_jump = self.pending_jump.take().filter(|_| report.update.is_none());
+        // The mount's move the odometry saw, in the camera frame, when the image confirms it, and
+        // the newest frames that saw the new mount: the older frames are carried by it once the
+        // borrows of this search end.
+        let mut carry: Option<(Pose, usize)> = None;
         if report.update.is_none() && self.cfg.step_z > 0.0 && n > 1 {
-            let proposed = odometry_jump.map(|j| shifted_by_jump(&self.accepted, &j));
+            // The jump and the kept frames since it, this one included.
+            let (jump, since) = match (odometry_jump, pending_jump) {
+                (Some(j), _) => (Some(j), 1),
+                (None, Some((j, c))) if c < m => (Some(j), c + 1),
+                _ => (None, 1),
+            };
+            let proposed = jump.map(|j| shifted_by_jump(&self.accepted, &j));
+            // As many frames from before the jump as the window has older frames on the jump's own.
+            let older = &kept[(m - since).saturating_sub(n - 1)..m - since];
             let hinted = proposed.and_then(|p| {
                 hinted_shift(
                     &mut self.searcher,
                     &self.cfg,
-                    &kept[m - 1..],
-                    &window[..n - 1],
+                    &kept[m - since..],
+                    older,
                     &k,
                     &p,
                     &bounds,
                 )
             });
+            if let (Some(j), None) = (jump, hinted)
+                && since <= self.cfg.odometry_defer_frames
+            {
+                self.pending_jump = Some((j, since));
+            }
             // The newest `frames` frames against the window's older ones, within `max_deg` per axis.
             let mut shift_in = |frames: usize, max_deg: f64| {
                 step_search(
@@ -1014,13 +1069,16 @@ impl Estimator {
             };
             let mut frames = 1;
             let (single, source) = match hinted {
-                Some(p) => (
-                    StepOutcome {
-                        proposed: true,
-                        shift: Some(p),
-                    },
-                    UpdateSource::OdometryJump,
-                ),
+                Some(p) => {
+                    frames = since;
+                    (
+                        StepOutcome {
+                            proposed: true,
+                            shift: Some(p),
+                        },
+                        UpdateSource::OdometryJump,
+                    )
+                }
                 None => (
                     shift_in(frames, self.cfg.step_max_deg),
                     UpdateSource::NewestFrame,
@@ -1047,7 +1105,7 @@ impl Estimator {
                 );
                 match (source, proposed) {
                     (UpdateSource::OdometryJump, Some(p)) if self.cfg.refine_across_jumps => {
-                        carry = Some(p * self.accepted.inverse());
+                        carry = Some((p * self.accepted.inverse(), newest.len()));
                     }
                     _ => self.mount_frames = newest.len(),
                 }
@@ -1055,6 +1113,7 @@ impl Estimator {
                 report.update = Some(source);
                 published = after;
                 self.pending = None;
+                self.pending_jump = None;
                 self.epoch = newest.len();
                 // The shift is a detected miscalibration, whatever the window's F_c said before.
                 self.correcting = true;
@@ -1103,21 +1162,19 @@ impl Estimator {
         report.extrinsic = self.accepted;
         report.confidence = self.confidence;
         report.covariance = self.covariance;
-        if let Some(l) = carry {
-            self.carry_older_frames(&l);
+        if let Some((l, newest)) = carry {
+            self.carry_older_frames(&l, newest);
         }
         report
     }
 
-    /// Move the points of every kept frame but the newest by the mount's move `l` (a rotation about
-    /// the camera's centre, in the camera frame), so that the published extrinsic projects them as
-    /// the one before the move did. Exact at the published extrinsic; at a candidate `δ` away the
+    /// Move the points of every kept frame but the `newest` by the mount's move `l` (a rotation
+    /// about the camera's centre, in the camera frame), so that the published extrinsic projects them
+    /// as the one before the move did. Exact at the published extrinsic; at a candidate `δ` away the
     /// error is of the order of `|δ|·|l|` (0.01° for a 0.5° refinement across a 0.9° step).
-    fn carry_older_frames(&mut self, l: &Pose) {
+    fn carry_older_frames(&mut self, l: &Pose, newest: usize) {
         let c = carried(&self.accepted, l).to_homogeneous().cast::<f32>();
-        let Some((_, older)) = self.order.split_last() else {
-            return;
-        };
+        let older = &self.order[..self.order.len().saturating_sub(newest)];
         for &i in older {
             let frame = &mut self.frames[i];
             for cloud in [&mut frame.horizontal, &mut frame.vertical] {
@@ -1426,26 +1483,40 @@ fn hinted_shift(
     hinted: &Pose,
     bounds: &Bounds,
 ) -> Option<Pose> {
-    let around = Bounds {
-        start: *hinted,
-        max_update_rot: cfg.odometry_climb_deg.to_radians(),
-        ..*bounds
+    let mut climb = |deg: f64| {
+        let around = Bounds {
+            start: *hinted,
+            max_update_rot: deg.to_radians(),
+            ..*bounds
+        };
+        thin_rotation_climb(
+            searcher,
+            cfg,
+            newest,
+            k,
+            hinted,
+            cfg.step_evaluations,
+            &around,
+        )
+        .pose
     };
     // The climb also decides the test: the proposal carries the published extrinsic's error, and
     // the newest frame's preference for it over the published one is weaker (tested as it is, at 2
     // standard errors: 0.183° against 0.157° on protocol seeds 1–24).
-    let pose = thin_rotation_climb(
-        searcher,
-        cfg,
-        newest,
-        k,
-        hinted,
-        cfg.step_evaluations,
-        &around,
-    )
-    .pose;
+    let near = climb(cfg.odometry_climb_deg);
+    let pose = if cfg.odometry_escape_deg > cfg.odometry_climb_deg {
+        let far = climb(cfg.odometry_escape_deg);
+        let (_, g, se) = window_gain(newest, k, &far, &near, Stage::Fine, cfg.alpha, 0.0);
+        if g > cfg.odometry_escape_z * se {
+            far
+        } else {
+            near
+        }
+    } else {
+        near
+    };
     let z_older = cfg.odometry_z * cfg.step_z_older / cfg.step_z;
-    shift_confirmed(
+    let confirmed = shift_confirmed(
         cfg,
         newest,
         older,
@@ -1453,15 +1524,30 @@ fn hinted_shift(
         &pose,
         &bounds.start,
         (cfg.odometry_z, z_older),
-    )
-    .then(|| {
+    );
+    if confirmed {
         let (_, g, se) = window_gain(newest, k, &pose, hinted, Stage::Fine, cfg.alpha, 0.0);
-        if g > cfg.odometry_climb_z * se {
+        return Some(if g > cfg.odometry_climb_z * se {
             pose
         } else {
             *hinted
+        });
+    }
+    if cfg.odometry_trust_z > 0.0 {
+        let (_, g, se) = window_gain(
+            newest,
+            k,
+            hinted,
+            &bounds.start,
+            Stage::Fine,
+            cfg.alpha,
+            0.0,
+        );
+        if g > -cfg.odometry_trust_z * se {
+            return Some(*hinted);
         }
-    })
+    }
+    None
 }
 
 /// The coarse stage: the best rotation of a grid around the start, then the first-better climb on the
@@ -1762,6 +1848,95 @@ mod tests {
         assert!((t.rotation.angle() - before).abs() < 1e-9, "{t:?}");
         let moved = (t.translation.vector - Vector3::new(0.06, -0.08, -0.27)).norm();
         assert!(moved < 1e-9, "translation moved by {moved} m");
+    }
+
+    /// An estimator that has seen `n` frames of the synthetic street without drift, from the truth.
+    fn synthetic_estimator(n: usize) -> (Estimator, Pose) {
+        // The datasets crate links the library's non-test build: its types are converted by field.
+        let source = calib_datasets::FrameSource::synthetic(1, n);
+        let truth = source.t_calib();
+        let i = source.intrinsics();
+        let k = Intrinsics {
+            fx: i.fx,
+            fy: i.fy,
+            cx: i.cx,
+            cy: i.cy,
+            width: i.width,
+            height: i.height,
+        };
+        let mut est = Estimator::new(EstimatorConfig::default(), k, truth);
+        for f in 0..n {
+            let fr = source.load(f).expect("frame");
+            let v = fr.image.view();
+            let image = ImageView {
+                width: v.width,
+                height: v.height,
+                stride: v.stride,
+                // Its pixel format type too: told apart by the row's bytes per pixel.
+                format: if v.stride == v.width as usize {
+                    crate::PixelFormat::Gray8
+                } else {
+                    crate::PixelFormat::Rgb8
+                },
+                data: v.data,
+            };
+            est.update(&image, &ScanView { points: &fr.scan }, fr.stamp_s, f as u64)
+                .expect("valid frame");
+        }
+        (est, truth)
+    }
+
+    #[test]
+    fn an_odometry_proposal_is_taken_unless_the_newest_frame_objects() {
+        use crate::geometry::{PoseError, delta_pose};
+        let (mut est, truth) = synthetic_estimator(3);
+        let kept: Vec<WindowFrame> = est.order.iter().map(|&i| est.frames[i].clone()).collect();
+        let kept: Vec<&WindowFrame> = kept.iter().collect();
+        let (newest, older) = (&kept[2..], &kept[..2]);
+        let k = est.k;
+        let d = 0.5f64.to_radians();
+        let off = delta_pose(&Delta::new(d, -d, d, 0.0, 0.0, 0.0)) * truth;
+        let bounds = |start: Pose| Bounds {
+            reference: truth,
+            max_rot: est.cfg.max_offset_deg.to_radians(),
+            max_trans: est.cfg.max_offset_m,
+            start,
+            max_update_rot: est.cfg.max_update_deg.to_radians(),
+        };
+        for trust_z in [0.0, 2.0] {
+            let cfg = EstimatorConfig {
+                odometry_trust_z: trust_z,
+                ..est.cfg.clone()
+            };
+            // A true jump: the published extrinsic is 0.5° per axis off the new mount and the
+            // odometry proposes the truth. (Older frames saw the same mount here, so only the
+            // newest frame's preference can pass the proposal: the trust path.)
+            let taken = hinted_shift(
+                &mut est.searcher,
+                &cfg,
+                newest,
+                older,
+                &k,
+                &truth,
+                &bounds(off),
+            );
+            assert_eq!(taken.is_some(), trust_z > 0.0, "trust_z {trust_z}");
+            if let Some(t) = taken {
+                assert!(PoseError::between(&t, &truth).max_axis_deg() < 1e-9);
+            }
+            // A false jump (the vehicle's): the proposal is 0.5° per axis off a correct extrinsic,
+            // and the newest frame prefers the published one by far.
+            let refused = hinted_shift(
+                &mut est.searcher,
+                &cfg,
+                newest,
+                older,
+                &k,
+                &off,
+                &bounds(truth),
+            );
+            assert!(refused.is_none(), "trust_z {trust_z}: took {refused:?}");
+        }
     }
 
     #[test]

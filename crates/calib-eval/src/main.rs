@@ -8,8 +8,9 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
+use calib_core::estimator::shifted_by_jump;
 use calib_core::geometry::{PoseError, pose_to_row_major};
-use calib_core::{Estimator, EstimatorConfig, ScanView};
+use calib_core::{Estimator, EstimatorConfig, LocalMapStatus, ScanView};
 use calib_datasets::{Drift, FrameSource, apply_drift};
 use clap::Parser;
 
@@ -138,6 +139,15 @@ fn run(args: Args) -> Result<()> {
         let replaced = rep
             .update
             .map(|_| PoseError::between(&held, &truth).mean_axis_deg());
+        // What the odometry proposed when it saw the mount jump: the held estimate moved by the jump.
+        let proposal_err = match rep.local_map {
+            LocalMapStatus::Registered { jump: Some(j), .. } => Some(
+                PoseError::between(&shifted_by_jump(&held, &j), &truth)
+                    .rot_deg
+                    .to_vec(),
+            ),
+            _ => None,
+        };
         held = rep.extrinsic;
         let err = PoseError::between(&rep.extrinsic, &truth);
         let before = PoseError::between(&t_calib, &truth);
@@ -177,6 +187,7 @@ fn run(args: Args) -> Result<()> {
             updated: rep.update.is_some(),
             update: rep.update.map(|u| u.name().to_string()),
             replaced_rot_err_mean_deg: replaced,
+            odometry_proposal_rot_err_deg: proposal_err,
             update_ms,
             rot_err_deg: err.rot_deg.to_vec(),
             rot_err_angle_deg: err.angle_deg,

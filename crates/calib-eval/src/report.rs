@@ -22,6 +22,9 @@ pub struct FrameRecord {
     /// On a change: the mean per-axis rotation error (degrees) the replaced estimate has against this
     /// frame's truth, i.e. what holding it would have given.
     pub replaced_rot_err_mean_deg: Option<f64>,
+    /// On a frame where the LiDAR odometry saw the mount jump: the rotation error (as
+    /// `rot_err_deg`) of its proposal, the previous estimate moved by the jump.
+    pub odometry_proposal_rot_err_deg: Option<Vec<f64>>,
     pub update_ms: f64,
     /// Rotation error about the camera x, y, z axes (degrees): rotation vector of `T_est · T_true⁻¹`.
     pub rot_err_deg: Vec<f64>,
@@ -352,6 +355,7 @@ mod tests {
             updated,
             update: updated.then(|| "window".into()),
             replaced_rot_err_mean_deg: updated.then_some(1.0),
+            odometry_proposal_rot_err_deg: None,
             update_ms: 1.0,
             rot_err_deg: vec![err_deg, -err_deg, 0.0],
             rot_err_angle_deg: err_deg,
