@@ -17,9 +17,9 @@ fn kitti_without_drift_the_published_extrinsic_stays_within_noise() {
 }
 
 /// One pass of the drive under the paper protocol, measured (the README's twelve-seed table has the
-/// three-loop numbers): seed 1 0.173° against 1.563° uncorrected; seed 14 0.137° against 1.049°
-/// (last round, with the refinement restarted at every step, 0.081° and 0.203°; with the odometry
-/// off 0.240° and 0.209°).
+/// three-loop numbers): seed 1 0.073° against 1.563° uncorrected; seed 14 0.116° against 1.049°
+/// (last round, before the proposal was trusted, 0.173° and 0.137°; with the odometry off 0.240° and
+/// 0.209°).
 /// Seed 14 starts −1° on every axis in a stretch where single windows support the right correction
 /// by only 5.6–7.5 pooled standard errors, short of the gate's 8: without the consecutive-window path
 /// (`repeat_frames = 0`) it is never corrected and ends at 1.103°.

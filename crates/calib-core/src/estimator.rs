@@ -92,7 +92,8 @@ pub struct EstimatorConfig {
     /// (on KITTI 0013, a 20-frame stretch leans by up to +0.3° in roll); the frames since the change
     /// all saw the same mount, so their summed score pins it down better. 18 frames (1.8 s at 10 Hz)
     /// within `refine_frame_evaluations` 2,400: 0.147° over 72 protocol seeds, against 0.161° with 8
-    /// restarted at every step (36 frames and 7,200: 0.142°, at three times the search's p99).
+    /// restarted at every step (36 frames and 7,200: 0.142°, at three times the search's p99); both
+    /// measured before the proposal was trusted (`odometry_trust_z`).
     /// 0 frames: off.
     pub refine_frames: usize,
     pub refine_min_frames: usize,
