@@ -1471,10 +1471,12 @@ fn carried(published: &Pose, l: &Pose) -> Pose {
     published.inverse() * l.inverse() * published
 }
 
-/// A shift the odometry proposes (`hinted`): a rotation climb from it on the newest frame's thin map
-/// (within `odometry_climb_deg`), then the newest-frame tests at `odometry_z`. When they pass, the
-/// climb's pose if the newest frame prefers it to the proposal by `odometry_climb_z`, else the
-/// proposal.
+/// A shift the odometry proposes (`hinted`): a rotation climb from it on the newest frame(s)' thin
+/// map (within `odometry_climb_deg`, or the wider `odometry_escape_deg` climb when those frames
+/// prefer it by `odometry_escape_z`), then the newest-frame tests at `odometry_z`. When they pass,
+/// the climb's pose if the newest frames prefer it to the proposal by `odometry_climb_z`, else the
+/// proposal; when they fail, the proposal unless the newest frames object to it by
+/// `odometry_trust_z`.
 fn hinted_shift(
     searcher: &mut Searcher,
     cfg: &EstimatorConfig,

@@ -297,8 +297,8 @@ impl SensorProducer {
         self.camera_seq += 1;
         self.camera.notify(S)?;
         // A consumer that joined since the camera info was sent (a restarted daemon) receives it
-        // from the history now; nothing is lost if this fails, it is retried with the next frame.
-        let _ = self.info.publisher.update_connections();
+        // from the history now.
+        self.serve_late_joiners();
         Ok(header)
     }
 

@@ -338,26 +338,24 @@ fn main_loop(
             }
             return CallbackProgression::Continue;
         };
-        if frames.is_none() {
-            if !estimator_ready.load(Ordering::Acquire) {
+        let f = match &frames {
+            Some(f) => f,
+            None if !estimator_ready.load(Ordering::Acquire) => {
                 return CallbackProgression::Continue;
             }
-            match FrameSubscribers::new(sensors) {
+            None => match FrameSubscribers::new(sensors) {
                 Ok(f) => {
                     tracing::info!("estimator ready; subscribed to the camera and LiDAR streams");
-                    frames = Some(f);
                     // The input timeout runs from here: no frame could arrive before.
                     last_input_ns = now_ns();
+                    frames.insert(f)
                 }
                 Err(e) => {
                     subscribe_failed =
                         Some(anyhow::Error::new(e).context("subscribing to the frames"));
                     return CallbackProgression::Stop;
                 }
-            }
-        }
-        let Some(f) = frames.as_ref() else {
-            return CallbackProgression::Continue;
+            },
         };
         loop {
             match f.camera.receive() {
