@@ -14,7 +14,7 @@
 use anyhow::{Context, Result};
 use calib_core::geometry::{Delta, Pose, perturb};
 use calib_core::score::Stage;
-use calib_core::{Estimator, EstimatorConfig, ScanView};
+use calib_core::{Estimator, ScanView};
 use calib_datasets::FrameSource;
 use rayon::prelude::*;
 
@@ -64,7 +64,7 @@ fn main() -> Result<()> {
         FrameSource::kitti_raw(std::path::Path::new(which))?
     };
     let frames = frames.unwrap_or(source.len()).min(source.len());
-    let mut cfg = EstimatorConfig::default();
+    let mut cfg = source.estimator_config();
     for kv in settings {
         cfg.set_pair(kv)?;
     }

@@ -9,23 +9,23 @@
 use anyhow::Result;
 use calib_core::geometry::{Delta, Pose, perturb};
 use calib_core::score::Stage;
-use calib_core::{Estimator, EstimatorConfig, ScanView};
+use calib_core::{Estimator, ScanView};
 use calib_datasets::FrameSource;
 
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let which = args.first().map(String::as_str).unwrap_or("synthetic");
-    let mut cfg = EstimatorConfig::default();
-    for kv in args.iter().skip(1) {
-        cfg.set_pair(kv)?;
-    }
-    // The estimator must not move: every window is scored around the calibration.
-    cfg.gate_z = f64::INFINITY;
     let source = if which == "synthetic" {
         FrameSource::synthetic(1, 30)
     } else {
         FrameSource::kitti_raw(std::path::Path::new(which))?
     };
+    let mut cfg = source.estimator_config();
+    for kv in args.iter().skip(1) {
+        cfg.set_pair(kv)?;
+    }
+    // The estimator must not move: every window is scored around the calibration.
+    cfg.gate_z = f64::INFINITY;
     let t = source.t_calib();
     let mut rng = 0x9E37_79B9_7F4A_7C15u64;
     let mut next = || {

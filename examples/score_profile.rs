@@ -10,7 +10,7 @@
 use anyhow::{Context, Result};
 use calib_core::geometry::{Delta, perturb};
 use calib_core::score::Stage;
-use calib_core::{Estimator, EstimatorConfig, ScanView};
+use calib_core::{Estimator, ScanView};
 use calib_datasets::FrameSource;
 
 fn main() -> Result<()> {
@@ -35,7 +35,7 @@ fn main() -> Result<()> {
         .context("START must be a number")?
         .unwrap_or(0);
     let t = source.t_calib();
-    let mut cfg = EstimatorConfig::default();
+    let mut cfg = source.estimator_config();
     let (mut png, mut scale) = (None, 1.0f64);
     for kv in settings {
         if let Some(path) = kv.strip_prefix("png=") {

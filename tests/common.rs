@@ -22,7 +22,7 @@ pub struct Run {
 
 /// Run the estimator over `frames` frames of `source` (looping), the mount drifting by `drift`.
 pub fn run(source: &FrameSource, drift: &Drift, frames: usize) -> Run {
-    run_with(EstimatorConfig::default(), source, drift, frames)
+    run_with(source.estimator_config(), source, drift, frames)
 }
 
 /// [`run`] with a given estimator configuration.

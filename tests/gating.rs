@@ -123,14 +123,14 @@ fn synthetic_drift_runs_publish_changes_that_help() {
         // The image-only paths on their own, as for a camera that turns on its mount (the LiDAR's
         // odometry then sees nothing).
         let name = format!("synthetic seed {seed}, odometry off");
-        let r = run_with(odometry_off(), &src, &drift, 40);
+        let r = run_with(odometry_off(&src), &src, &drift, 40);
         assert_changes_help(&name, &r, 0.7, 0.5);
         assert_each_source_helps(&name, &r, 0.0);
     }
 }
 
-fn odometry_off() -> EstimatorConfig {
-    let mut cfg = EstimatorConfig::default();
+fn odometry_off(src: &FrameSource) -> EstimatorConfig {
+    let mut cfg = src.estimator_config();
     cfg.set("odometry_jump_deg", 0.0).expect("a known key");
     cfg
 }
@@ -179,7 +179,7 @@ fn kitti_newest_pair_publishes_changes_that_help() {
     let drift = Drift::paper(1, n as u64);
     // With the odometry on, it is the odometry proposal that catches the steps of the protocol's
     // LiDAR-side drift; the pair test is for shifts it does not see.
-    let mut cfg = odometry_off();
+    let mut cfg = odometry_off(&src);
     cfg.set("step_pair_max_deg", 1.25).expect("a known key");
     let r = run_with(cfg, &src, &drift, n);
     assert!(

@@ -17,7 +17,7 @@ use std::time::Instant;
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 use anyhow::{Context, Result};
-use calib_core::{Estimator, EstimatorConfig, ScanView};
+use calib_core::{Estimator, ScanView};
 use calib_datasets::{Drift, FrameSource, apply_drift};
 use clap::Parser;
 use hdrhistogram::Histogram;
@@ -63,7 +63,7 @@ fn main() -> Result<()> {
     let new_hist = || Histogram::<u64>::new_with_bounds(1, 60_000_000, 3);
     let (mut h_img, mut h_lidar, mut h_search, mut h_total) =
         (new_hist()?, new_hist()?, new_hist()?, new_hist()?);
-    let mut cfg = EstimatorConfig::default();
+    let mut cfg = source.estimator_config();
     for kv in &args.set {
         cfg.set_pair(kv).context("--set")?;
     }

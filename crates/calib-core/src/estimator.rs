@@ -372,6 +372,7 @@ impl EstimatorConfig {
             "min_vertical_span_deg" => self.lidar.min_vertical_span_deg = v as f32,
             "max_line_width_px" => self.lidar.max_line_width_px = v as f32,
             "deskew" => self.lidar.deskew = v != 0.0,
+            "image_delay_s" => self.lidar.image_delay_s = v,
             "ndt_resolution_m" => self.ndt.resolution_m = v as f32,
             "ndt_voxel_m" => self.ndt.source_voxel_m = v as f32,
             "ndt_max_iterations" => self.ndt.max_iterations = v as usize,

@@ -74,6 +74,9 @@ pub struct LidarConfig {
     pub sweep: Sweep,
     pub trigger_azimuth: f32,
     pub deskew: bool,
+    /// The moment the image shows, after the sensor faced `trigger_azimuth` (seconds): the sweep is
+    /// de-skewed to it. 0 for a camera that exposes at the trigger (the synthetic street).
+    pub image_delay_s: f64,
     /// Score weight of a line point is `sqrt(jump / full_weight_jump_m)`, capped at 1; 0 weighs all
     /// points alike (the default: measured on the shared KITTI drive and the synthetic street, 4 m
     /// gave no gain and 10 m made both worse).
@@ -112,6 +115,7 @@ impl Default for LidarConfig {
             sweep: Sweep::Clockwise,
             trigger_azimuth: 0.0,
             deskew: true,
+            image_delay_s: 0.0,
             full_weight_jump_m: 0.0,
             min_vertical_span_deg: 1.3,
             max_horizontal_rings: 2,
@@ -371,7 +375,7 @@ impl LidarFeatures {
                 let dt = match self.cfg.sweep {
                     Sweep::Clockwise => -d / omega,
                     Sweep::CounterClockwise => d / omega,
-                };
+                } - self.cfg.image_delay_s;
                 // The pose at time dt relative to the trigger: exp(dt·ξ) with ξ the velocity twist.
                 let rot = nalgebra::UnitQuaternion::from_scaled_axis(w * dt);
                 let p = rot * nalgebra::Vector3::new(x, y, z) + v * dt;

@@ -9,5 +9,5 @@ pub mod synthetic;
 pub use drift::{Drift, DriftTransform, apply_drift};
 pub use error::ReadError;
 pub use kitti::{Calibration, Image, RawDrive};
-pub use source::{Frame, FrameSource, SourceError, parse_frame_range};
+pub use source::{Frame, FrameSource, KITTI_IMAGE_DELAY_S, SourceError, parse_frame_range};
 pub use synthetic::SyntheticWorld;

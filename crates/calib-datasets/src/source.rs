@@ -2,6 +2,7 @@
 
 use std::path::Path;
 
+use calib_core::EstimatorConfig;
 use calib_core::geometry::{Intrinsics, Pose};
 
 use crate::error::ReadError;
@@ -47,6 +48,13 @@ impl std::fmt::Display for SourceError {
 
 impl std::error::Error for SourceError {}
 
+/// KITTI's camera is triggered as the Velodyne faces forward and its images are stamped 8.6–10.6 ms
+/// after the scan's forward stamp (drive 0013); the exposure lies in between. Measured on drive 0013
+/// with nothing drifting (`scene_optimum`): de-skewing the sweep to 0 / 5 / 10.5 ms after the
+/// trigger puts the drive's translation optimum at z −6 / 0 / +6 cm from the calibration (the car
+/// drives about 11 m/s), so 5 ms.
+pub const KITTI_IMAGE_DELAY_S: f64 = 0.005;
+
 impl FrameSource {
     /// The frames a tool replays: the KITTI raw drive at `kitti` (all of it, or `--frames A..B`), else
     /// `--frames N` (default 60) frames of the synthetic street of `synthetic_seed`.
@@ -71,6 +79,18 @@ impl FrameSource {
                 Ok((Self::synthetic(synthetic_seed, n), 0..n))
             }
         }
+    }
+
+    /// The estimator's defaults with this source's sensor timing: the moment its images show after
+    /// the LiDAR faced the camera (see [`KITTI_IMAGE_DELAY_S`]; the synthetic camera exposes at
+    /// that moment).
+    pub fn estimator_config(&self) -> EstimatorConfig {
+        let mut cfg = EstimatorConfig::default();
+        cfg.lidar.image_delay_s = match self {
+            FrameSource::Kitti(_) => KITTI_IMAGE_DELAY_S,
+            FrameSource::Synthetic { .. } => 0.0,
+        };
+        cfg
     }
 
     /// Capture time of frame `j` (seconds), without loading it.

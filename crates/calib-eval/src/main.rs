@@ -97,7 +97,7 @@ fn run(args: Args) -> Result<()> {
 
     let k = source.intrinsics();
     let t_calib = source.t_calib();
-    let mut cfg = EstimatorConfig::default();
+    let mut cfg = source.estimator_config();
     for kv in &args.set {
         apply_override(&mut cfg, kv)?;
     }

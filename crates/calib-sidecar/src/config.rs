@@ -67,15 +67,30 @@ struct FileLayout {
     estimator: BTreeMap<String, f64>,
 }
 
-/// Read the TOML file: `[daemon]` keys and `[estimator]` tunables.
-pub fn read_config(path: &Path) -> Result<(DaemonConfig, EstimatorConfig), ConfigError> {
+/// Read the TOML file: `[daemon]` keys and `[estimator]` tunables, the latter over `base`.
+pub fn read_config(
+    path: &Path,
+    base: EstimatorConfig,
+) -> Result<(DaemonConfig, EstimatorConfig), ConfigError> {
     let text = std::fs::read_to_string(path).map_err(|e| err(path, None, e.to_string()))?;
-    parse_config(path, &text)
+    parse_config(path, &text, base)
+}
+
+/// The estimator's defaults for the rig `--initial-extrinsic` names: a KITTI drive folder's rig has
+/// its camera's timing ([`calib_datasets::KITTI_IMAGE_DELAY_S`]); a JSON file says nothing about
+/// timing (set `image_delay_s` in `[estimator]`).
+pub fn rig_defaults(initial_extrinsic: Option<&Path>) -> EstimatorConfig {
+    let mut cfg = EstimatorConfig::default();
+    if initial_extrinsic.is_some_and(Path::is_dir) {
+        cfg.lidar.image_delay_s = calib_datasets::KITTI_IMAGE_DELAY_S;
+    }
+    cfg
 }
 
 pub fn parse_config(
     path: &Path,
     text: &str,
+    base: EstimatorConfig,
 ) -> Result<(DaemonConfig, EstimatorConfig), ConfigError> {
     let layout: FileLayout = toml::from_str(text).map_err(|e| {
         let line = e
@@ -83,7 +98,7 @@ pub fn parse_config(
             .map(|s| text[..s.start.min(text.len())].matches('\n').count() + 1);
         err(path, line, e.message().to_string())
     })?;
-    let mut est = EstimatorConfig::default();
+    let mut est = base;
     for (k, v) in &layout.estimator {
         est.set(k, *v)
             .map_err(|e| err(path, None, format!("[estimator] {e}")))?;
@@ -146,18 +161,43 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_kitti_drive_folder_brings_the_kitti_camera_timing() {
+        assert_eq!(rig_defaults(None).lidar.image_delay_s, 0.0);
+        let json = Path::new("extrinsic.json");
+        assert_eq!(rig_defaults(Some(json)).lidar.image_delay_s, 0.0);
+        let folder = std::env::temp_dir();
+        assert_eq!(
+            rig_defaults(Some(&folder)).lidar.image_delay_s,
+            calib_datasets::KITTI_IMAGE_DELAY_S
+        );
+    }
+
+    #[test]
     fn toml_keys_and_errors() {
         let p = Path::new("d.toml");
+        let mut base = EstimatorConfig::default();
+        base.lidar.image_delay_s = 0.005;
         let (d, e) = parse_config(
             p,
             "[daemon]\npair_tolerance_ms = 20\n[estimator]\ngate_z = 6\n",
+            base.clone(),
         )
         .expect("valid");
         assert_eq!(d.pair_tolerance_ms, 20.0);
         assert_eq!(e.gate_z, 6.0);
-        let bad = parse_config(p, "[daemon]\n\npair_tolerance = 20\n").expect_err("unknown key");
+        // The rig's defaults hold where the file is silent, and give way where it speaks.
+        assert_eq!(e.lidar.image_delay_s, 0.005);
+        let (_, e) = parse_config(p, "[estimator]\nimage_delay_s = 0.002\n", base).expect("valid");
+        assert_eq!(e.lidar.image_delay_s, 0.002);
+        let bad = parse_config(
+            p,
+            "[daemon]\n\npair_tolerance = 20\n",
+            EstimatorConfig::default(),
+        )
+        .expect_err("unknown key");
         assert_eq!(bad.line, Some(3), "{bad}");
-        let bad = parse_config(p, "[estimator]\nno_such = 1\n").expect_err("unknown tunable");
+        let bad = parse_config(p, "[estimator]\nno_such = 1\n", EstimatorConfig::default())
+            .expect_err("unknown tunable");
         assert!(bad.to_string().contains("no_such"), "{bad}");
     }
 

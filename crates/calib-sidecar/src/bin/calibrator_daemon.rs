@@ -24,7 +24,7 @@ use calib_ipc::sensors::{CameraSample, FrameSubscribers, ScanSample, SensorListe
 use calib_ipc::services::Opener;
 use calib_ipc::{Prefix, now_ns, validate};
 use calib_msgs::{ALGORITHM_VERSION, CameraInfo, Extrinsics, PIXEL_GRAY8, SCHEMA_VERSION, state};
-use calib_sidecar::config::{DaemonConfig, read_config, read_initial_extrinsic};
+use calib_sidecar::config::{DaemonConfig, read_config, read_initial_extrinsic, rig_defaults};
 use calib_sidecar::latency::{Counters, Latency, StageTimes};
 use calib_sidecar::pairing::{Inbox, Paired, Pairer, Stamped, Work};
 use calib_sidecar::state::{
@@ -140,9 +140,10 @@ fn initial_extrinsic(args: &Args, state_path: &std::path::Path) -> Result<(Pose,
 
 fn run(args: Args) -> Result<()> {
     let prefix = Prefix::new(&args.prefix)?;
+    let rig = rig_defaults(args.initial_extrinsic.as_deref());
     let (dcfg, ecfg) = match &args.config {
-        Some(p) => read_config(p)?,
-        None => (DaemonConfig::default(), EstimatorConfig::default()),
+        Some(p) => read_config(p, rig)?,
+        None => (DaemonConfig::default(), rig),
     };
     let state_path = args
         .state
