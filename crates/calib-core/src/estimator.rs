@@ -12,6 +12,7 @@ use crate::lidar_features::{
 use crate::ndt::{Ndt, NdtConfig, NdtError};
 use crate::score::{ClassWeighting, Stage, WindowFrame};
 use crate::search::{Bounds, Neighbourhood, Searcher, Steps};
+use crate::translation::TranslationProfile;
 
 /// Every tunable of the estimator, with the values the README's numbers were measured with.
 #[derive(Clone, Debug)]
@@ -174,6 +175,18 @@ pub struct EstimatorConfig {
     /// aliased extrinsic that the proposals would otherwise carry along (0: no wider climb).
     pub odometry_escape_deg: f64,
     pub odometry_escape_z: f64,
+    /// The translation's long-horizon estimate (see [`crate::translation`]): a grid of
+    /// `(2·translation_half + 1)³` cells `translation_step_m` apart around the initial translation,
+    /// each frame scored at every cell; the best cell over the last `translation_frames` frames
+    /// (at least `translation_min_frames`) is published when it lies `translation_min_move_m` or
+    /// more from the published translation and those frames prefer it by `translation_z` standard
+    /// errors of their paired differences. 0 frames: off.
+    pub translation_frames: usize,
+    pub translation_min_frames: usize,
+    pub translation_half: usize,
+    pub translation_step_m: f64,
+    pub translation_min_move_m: f64,
+    pub translation_z: f64,
 }
 
 impl Default for EstimatorConfig {
@@ -236,6 +249,12 @@ impl Default for EstimatorConfig {
             odometry_trust_z: 2.0,
             odometry_escape_deg: 0.75,
             odometry_escape_z: 2.0,
+            translation_frames: 100,
+            translation_min_frames: 30,
+            translation_half: 4,
+            translation_step_m: 0.02,
+            translation_min_move_m: 0.04,
+            translation_z: 3.0,
         }
     }
 }
@@ -347,6 +366,12 @@ impl EstimatorConfig {
             "odometry_trust_z" => self.odometry_trust_z = v,
             "odometry_escape_deg" => self.odometry_escape_deg = v,
             "odometry_escape_z" => self.odometry_escape_z = v,
+            "translation_frames" => self.translation_frames = v as usize,
+            "translation_min_frames" => self.translation_min_frames = v as usize,
+            "translation_half" => self.translation_half = v as usize,
+            "translation_step_m" => self.translation_step_m = v,
+            "translation_min_move_m" => self.translation_min_move_m = v,
+            "translation_z" => self.translation_z = v,
             // The start step, with the smallest step a quarter of it.
             "fine_trans_step_m" => {
                 (self.fine_steps.trans, self.fine_min_steps.trans) = (v, v / 4.0)
@@ -433,16 +458,19 @@ pub enum UpdateSource {
     OdometryJump,
     /// The rotation-only refinement over the frames since the last correction.
     Refinement,
+    /// The translation's long-horizon estimate (see [`crate::translation`]).
+    Translation,
 }
 
 impl UpdateSource {
-    pub const ALL: [UpdateSource; 6] = [
+    pub const ALL: [UpdateSource; 7] = [
         UpdateSource::Window,
         UpdateSource::Repeated,
         UpdateSource::NewestFrame,
         UpdateSource::NewestPair,
         UpdateSource::OdometryJump,
         UpdateSource::Refinement,
+        UpdateSource::Translation,
     ];
 
     pub fn name(self) -> &'static str {
@@ -453,6 +481,7 @@ impl UpdateSource {
             UpdateSource::NewestPair => "newest-pair",
             UpdateSource::OdometryJump => "odometry-jump",
             UpdateSource::Refinement => "refinement",
+            UpdateSource::Translation => "translation",
         }
     }
 }
@@ -582,6 +611,7 @@ pub struct Estimator {
     mount_frames: usize,
     spare: usize,
     searcher: Searcher,
+    translation: TranslationProfile,
     /// The last [`WindowFrame::id`] given.
     next_frame_id: u64,
     /// First image row the next image is processed from: the highest projected line point of the
@@ -638,6 +668,11 @@ impl Estimator {
             mount_frames: 0,
             spare: 0,
             searcher: Searcher::new(),
+            translation: TranslationProfile::new(
+                cfg.translation_half,
+                cfg.translation_step_m,
+                cfg.translation_frames,
+            ),
             next_frame_id: 0,
             row_start: 0,
             k,
@@ -813,6 +848,7 @@ impl Estimator {
             }
         };
         let spare = self.spare;
+        let before_update = self.accepted;
         self.select_points(spare);
         self.row_start = self.highest_row(spare);
         let frame = &mut self.frames[spare];
@@ -1143,6 +1179,37 @@ impl Estimator {
                 self.accepted = refined;
                 report.update = Some(UpdateSource::Refinement);
                 published = after;
+            }
+        }
+        if self.cfg.translation_frames > 0 {
+            // A rotation moves the translation with it (the changes are about the camera's centre);
+            // anything beyond that is a translation another path published, off the grid.
+            let r = self.accepted.rotation * before_update.rotation.inverse();
+            let moved = self.accepted.translation.vector - r * before_update.translation.vector;
+            if moved.norm() > 1e-6 {
+                self.translation.restart();
+            }
+            self.translation
+                .observe(&self.frames[spare], &k, &self.accepted, alpha);
+            if report.update.is_none()
+                && let Some(p) = self.translation.proposal(
+                    self.cfg.translation_min_frames,
+                    self.cfg.translation_min_move_m,
+                    self.cfg.translation_z,
+                )
+            {
+                let moved = self.translation.moved(&self.accepted, &p);
+                published = self.searcher.neighbourhood(
+                    window,
+                    &k,
+                    &moved,
+                    stage,
+                    alpha,
+                    self.cfg.detection_steps,
+                );
+                self.accepted = moved;
+                self.translation.accept(&p);
+                report.update = Some(UpdateSource::Translation);
             }
         }
         self.confidence = published.fraction_lower;

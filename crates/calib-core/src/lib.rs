@@ -14,6 +14,7 @@ pub mod lsd;
 pub mod ndt;
 pub mod score;
 pub mod search;
+pub mod translation;
 
 pub use estimator::{
     CalibrationState, Estimator, EstimatorConfig, FrameReport, LocalMapStatus, Prepared, SetError,

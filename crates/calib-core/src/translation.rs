@@ -1,0 +1,356 @@
+//! The translation's long-horizon estimate: one frame's lines locate the LiDAR to no better than
+//! ±10 cm, but the mount's translation barely changes, so the evidence of many frames adds up.
+//!
+//! Every frame scores its own points at a grid of translations around the initial extrinsic's (the
+//! rotation held at the one published); the scores of the last `rows` frames are kept, and the
+//! grid's best cell over them is proposed once the frames prefer it to the published translation by
+//! a paired margin.
+
+use rayon::prelude::*;
+
+use nalgebra::{Matrix2x3, Matrix3, UnitQuaternion, Vector3};
+
+use crate::geometry::{Intrinsics, Pose, Projection};
+use crate::score::{Stage, WindowFrame};
+
+/// The grid, its history of per-frame scores, and which cell is published.
+pub struct TranslationProfile {
+    /// Offsets of the cells from the initial translation (metres, camera frame).
+    offsets: Vec<[f64; 3]>,
+    /// `rows × offsets.len()` scores, a ring of the last `rows` frames.
+    history: Vec<f32>,
+    /// Sum of the kept rows per cell.
+    sum: Vec<f64>,
+    rows: usize,
+    len: usize,
+    head: usize,
+    /// The cell the published translation sits at.
+    current: usize,
+    centre: usize,
+    /// The newest frame's rotation compensation (see [`compensation`]).
+    last_compensation: Matrix3<f64>,
+}
+
+/// Why a proposal was made: the cell and its paired margin over the published one.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TranslationProposal {
+    /// Offset of the proposed translation from the published one (metres, camera frame).
+    pub shift: [f64; 3],
+    /// Mean per-frame gain over the kept frames, in its standard errors.
+    pub z: f64,
+    pub frames: usize,
+}
+
+impl TranslationProfile {
+    /// A `(2·half + 1)³` grid of `step_m` spacing, keeping `rows` frames (0: off).
+    pub fn new(half: usize, step_m: f64, rows: usize) -> Self {
+        let h = half as i64;
+        let mut offsets = Vec::with_capacity((2 * half + 1).pow(3));
+        for a in -h..=h {
+            for b in -h..=h {
+                for c in -h..=h {
+                    offsets.push([a as f64 * step_m, b as f64 * step_m, c as f64 * step_m]);
+                }
+            }
+        }
+        let centre = offsets.len() / 2;
+        TranslationProfile {
+            history: vec![0.0; rows * offsets.len()],
+            sum: vec![0.0; offsets.len()],
+            offsets,
+            rows,
+            len: 0,
+            head: 0,
+            current: centre,
+            centre,
+            last_compensation: Matrix3::zeros(),
+        }
+    }
+
+    pub fn frames(&self) -> usize {
+        self.len
+    }
+
+    /// Forget the evidence and take the published translation as the grid's centre: another path
+    /// moved the translation, so the grid no longer sits where the frames were scored.
+    pub fn restart(&mut self) {
+        self.len = 0;
+        self.head = 0;
+        self.sum.iter_mut().for_each(|s| *s = 0.0);
+        self.current = self.centre;
+    }
+
+    /// Score `frame` (its thin map) at every cell, the rotation and the published translation's cell
+    /// taken from `published`.
+    pub fn observe(&mut self, frame: &WindowFrame, k: &Intrinsics, published: &Pose, alpha: f32) {
+        if self.rows == 0 {
+            return;
+        }
+        let g = self.offsets.len();
+        if self.len == self.rows {
+            let old = &self.history[self.head * g..(self.head + 1) * g];
+            for (s, &o) in self.sum.iter_mut().zip(old) {
+                *s -= o as f64;
+            }
+        }
+        let cur = vec3(self.offsets[self.current]);
+        let a = compensation(frame, published);
+        let row = &mut self.history[self.head * g..(self.head + 1) * g];
+        row.par_iter_mut()
+            .zip(self.offsets.par_iter())
+            .for_each(|(s, o)| {
+                let p = at_cell(published, &a, vec3(*o) - cur);
+                *s = frame.score(&Projection::new(k, &p), Stage::Fine, alpha);
+            });
+        self.last_compensation = a;
+        for (s, &v) in self.sum.iter_mut().zip(row.iter()) {
+            *s += v as f64;
+        }
+        self.head = (self.head + 1) % self.rows;
+        self.len = (self.len + 1).min(self.rows);
+    }
+
+    /// The best cell over the kept frames, when there are at least `min_frames`, it lies at least
+    /// `min_move_m` from the published one, and the frames prefer it by `z` standard errors of their
+    /// paired differences.
+    pub fn proposal(
+        &self,
+        min_frames: usize,
+        min_move_m: f64,
+        z: f64,
+    ) -> Option<TranslationProposal> {
+        if self.rows == 0 || self.len < min_frames.max(2) {
+            return None;
+        }
+        let best =
+            (0..self.sum.len()).fold(
+                self.current,
+                |b, i| {
+                    if self.sum[i] > self.sum[b] { i } else { b }
+                },
+            );
+        let (a, c) = (self.offsets[best], self.offsets[self.current]);
+        let shift = [a[0] - c[0], a[1] - c[1], a[2] - c[2]];
+        if vec3(shift).norm() < min_move_m {
+            return None;
+        }
+        let g = self.offsets.len();
+        let n = self.len as f64;
+        let (mut s1, mut s2) = (0.0, 0.0);
+        for r in 0..self.len {
+            let row = &self.history[r * g..(r + 1) * g];
+            let d = (row[best] - row[self.current]) as f64;
+            s1 += d;
+            s2 += d * d;
+        }
+        let mean = s1 / n;
+        let var = (s2 / n - mean * mean).max(0.0) * n / (n - 1.0);
+        let se = (var / n).sqrt();
+        let margin = match (se > 0.0, mean > 0.0) {
+            (true, _) => mean / se,
+            // Every frame the same gain: as sure as the frames can be.
+            (false, true) => f64::INFINITY,
+            (false, false) => 0.0,
+        };
+        (margin >= z).then_some(TranslationProposal {
+            shift,
+            z: margin,
+            frames: self.len,
+        })
+    }
+
+    /// `published` moved by a proposal, with the rotation that keeps the newest frame's lines where
+    /// they were.
+    pub fn moved(&self, published: &Pose, p: &TranslationProposal) -> Pose {
+        at_cell(published, &self.last_compensation, vec3(p.shift))
+    }
+
+    /// The proposal was published: its cell is now the current one.
+    pub fn accept(&mut self, p: &TranslationProposal) {
+        let c = self.offsets[self.current];
+        let target = [c[0] + p.shift[0], c[1] + p.shift[1], c[2] + p.shift[2]];
+        if let Some(i) = self
+            .offsets
+            .iter()
+            .position(|o| (vec3(*o) - vec3(target)).norm() < 1e-9)
+        {
+            self.current = i;
+        }
+    }
+}
+
+/// The pose of a cell `d` away from the published translation: translation moved by `d` and the
+/// published rotation turned by `a · d` about the LiDAR's centre.
+fn at_cell(published: &Pose, a: &Matrix3<f64>, d: Vector3<f64>) -> Pose {
+    let r = UnitQuaternion::from_scaled_axis(a * d) * published.rotation;
+    Pose::from_parts((published.translation.vector + d).into(), r)
+}
+
+/// The rotation (a linear map of the translation offset, rotation vector per metre) that best keeps
+/// a frame's line points where they project: a translation across the view looks like a rotation
+/// for points at one depth, and only the rest — parallax between near and far lines — locates the
+/// LiDAR. Least squares over the points' image motion across their lines (a horizontal line point
+/// tells only vertical motion, a vertical one only horizontal), to first order.
+fn compensation(frame: &WindowFrame, published: &Pose) -> Matrix3<f64> {
+    let m = published.to_homogeneous();
+    let t = published.translation.vector;
+    let mut rr = Matrix3::<f64>::zeros();
+    let mut rt = Matrix3::<f64>::zeros();
+    for (cloud, row) in [(&frame.horizontal, 1usize), (&frame.vertical, 0usize)] {
+        for i in 0..cloud.len() {
+            let x = Vector3::new(cloud.x[i] as f64, cloud.y[i] as f64, cloud.z[i] as f64);
+            let p = m.fixed_view::<3, 3>(0, 0) * x + t;
+            if p.z < 0.5 {
+                continue;
+            }
+            let (u, v) = (p.x / p.z, p.y / p.z);
+            let proj = Matrix2x3::new(1.0, 0.0, -u, 0.0, 1.0, -v) / p.z;
+            // A rotation about the LiDAR's centre (at `t` in the camera frame) moves the point by
+            // `δθ × (p − t)`.
+            let q = p - t;
+            let cross = Matrix3::new(0.0, q.z, -q.y, -q.z, 0.0, q.x, q.y, -q.x, 0.0);
+            let jr = (proj * cross).row(row).into_owned();
+            let jt = proj.row(row).into_owned();
+            let w = cloud.w[i] as f64;
+            rr += jr.transpose() * jr * w;
+            rt += jr.transpose() * jt * w;
+        }
+    }
+    match rr.try_inverse() {
+        Some(inv) => -inv * rt,
+        None => Matrix3::zeros(),
+    }
+}
+
+fn vec3(a: [f64; 3]) -> Vector3<f64> {
+    Vector3::new(a[0], a[1], a[2])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::image_features::{HORIZONTAL, VERTICAL};
+
+    const K: Intrinsics = Intrinsics {
+        fx: 700.0,
+        fy: 700.0,
+        cx: 500.0,
+        cy: 200.0,
+        width: 1000,
+        height: 400,
+    };
+
+    /// Poles (vertical lines) and rails (horizontal lines) at 5 m and at 25 m, seen by a camera at
+    /// the LiDAR's place (`T_cam_lidar` the identity): the maps are drawn where the lines project,
+    /// and frame `j` keeps every `(j % 3) + 1`-th point, so the frames are alike but not equal.
+    fn frame(j: usize) -> WindowFrame {
+        let (w, h) = (K.width as usize, K.height as usize);
+        let mut f = WindowFrame::new(w, h, 4000);
+        let poles = [
+            (-3.0, 5.0),
+            (2.8, 5.0),
+            (-0.5, 5.0),
+            (-6.0, 25.0),
+            (2.0, 25.0),
+            (7.0, 25.0),
+        ];
+        let rails = [(-0.5, 5.0), (0.8, 5.0), (-3.0, 25.0), (2.0, 25.0)];
+        let cols: Vec<f64> = poles.iter().map(|&(x, z)| K.cx + K.fx * x / z).collect();
+        let rows: Vec<f64> = rails.iter().map(|&(y, z)| K.cy + K.fy * y / z).collect();
+        let near =
+            |v: f64, lines: &[f64]| lines.iter().map(|l| (v - l).abs()).fold(f64::MAX, f64::min);
+        for r in 0..h {
+            for c in 0..w {
+                let dv = near(c as f64, &cols);
+                let dh = near(r as f64, &rows);
+                f.maps.fine[VERTICAL].data[r * w + c] = (-dv * dv / 8.0).exp() as f32;
+                f.maps.fine[HORIZONTAL].data[r * w + c] = (-dh * dh / 8.0).exp() as f32;
+            }
+        }
+        let every = j % 3 + 1;
+        for (i, s) in (0..60).step_by(every).enumerate() {
+            let s = s as f64 / 60.0 - 0.5;
+            for &(x, z) in &poles {
+                f.vertical.push([x as f32, (s * 0.4 * z) as f32, z as f32]);
+            }
+            for &(y, z) in &rails {
+                f.horizontal
+                    .push([(s * 1.2 * z) as f32, y as f32, (z + 0.01 * i as f64) as f32]);
+            }
+        }
+        f
+    }
+
+    #[test]
+    fn the_compensation_keeps_lines_at_one_depth_in_place() {
+        // Only far lines: a lateral translation looks like a yaw there.
+        let mut f = WindowFrame::new(10, 10, 100);
+        for s in 0..20 {
+            let s = s as f32 / 20.0 - 0.5;
+            f.vertical.push([s * 10.0, s * 3.0, 20.0]);
+            f.horizontal.push([s * 12.0, -s * 2.0, 20.0]);
+        }
+        let published = Pose::identity();
+        let a = compensation(&f, &published);
+        let d = Vector3::new(0.04, -0.03, 0.0);
+        let moved = at_cell(&published, &a, d);
+        let (p0, p1) = (Projection::new(&K, &published), Projection::new(&K, &moved));
+        let px = |m: &[f32; 12], p: [f32; 3]| {
+            let w = m[8] * p[0] + m[9] * p[1] + m[10] * p[2] + m[11];
+            [
+                (m[0] * p[0] + m[1] * p[1] + m[2] * p[2] + m[3]) / w,
+                (m[4] * p[0] + m[5] * p[1] + m[6] * p[2] + m[7]) / w,
+            ]
+        };
+        let mut worst = 0.0f32;
+        let mut plain = 0.0f32;
+        let shifted = Pose::from_parts(d.into(), published.rotation);
+        let p2 = Projection::new(&K, &shifted);
+        for (cloud, axis) in [(&f.vertical, 0), (&f.horizontal, 1)] {
+            for i in 0..cloud.len() {
+                let p = [cloud.x[i], cloud.y[i], cloud.z[i]];
+                worst = worst.max((px(&p1.m, p)[axis] - px(&p0.m, p)[axis]).abs());
+                plain = plain.max((px(&p2.m, p)[axis] - px(&p0.m, p)[axis]).abs());
+            }
+        }
+        // 4 cm at 20 m is 1.4 px uncompensated; what is left is second order.
+        assert!(
+            plain > 1.0,
+            "the translation alone moves the lines {plain} px"
+        );
+        assert!(worst < 0.05, "compensated lines moved by {worst} px");
+    }
+
+    #[test]
+    fn the_profile_finds_a_lateral_offset_from_parallax() {
+        // Published: 4 cm off sideways and 2 cm up, with the rotation a window search would have
+        // found there (the far lines in place), so only the near lines are off.
+        let truth = Pose::identity();
+        let first = frame(0);
+        let off = Vector3::new(0.04, -0.02, 0.0);
+        let published = at_cell(&truth, &compensation(&first, &truth), off);
+        let mut profile = TranslationProfile::new(3, 0.02, 40);
+        for j in 0..12 {
+            profile.observe(&frame(j), &K, &published, 0.65);
+        }
+        let p = profile
+            .proposal(10, 0.03, 3.0)
+            .expect("the near lines' offset is found");
+        for (axis, (s, o)) in p.shift.iter().zip(off.iter()).enumerate() {
+            assert!(
+                (s + o).abs() < 0.011,
+                "axis {axis}: proposed {s:+.3} m against {:+.3} m off ({p:?})",
+                -o
+            );
+        }
+        // Fewer frames than asked, or a smaller move than asked: no proposal.
+        assert!(profile.proposal(13, 0.03, 3.0).is_none());
+        assert!(profile.proposal(10, 0.06, 3.0).is_none());
+        // At the truth, nothing to propose.
+        let mut still = TranslationProfile::new(3, 0.02, 40);
+        for j in 0..12 {
+            still.observe(&frame(j), &K, &truth, 0.65);
+        }
+        assert!(still.proposal(10, 0.01, 3.0).is_none());
+    }
+}
