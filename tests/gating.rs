@@ -178,9 +178,11 @@ fn kitti_newest_pair_publishes_changes_that_help() {
     let n = src.len() * 3;
     let drift = Drift::paper(1, n as u64);
     // With the odometry on, it is the odometry proposal that catches the steps of the protocol's
-    // LiDAR-side drift; the pair test is for shifts it does not see.
+    // LiDAR-side drift; the pair test is for shifts it does not see, beside the other image-only
+    // paths (the consecutive-window path, off by default since the odometry catches the steps).
     let mut cfg = odometry_off(&src);
     cfg.set("step_pair_max_deg", 1.25).expect("a known key");
+    cfg.set("repeat_frames", 3.0).expect("a known key");
     let r = run_with(cfg, &src, &drift, n);
     assert!(
         r.sources.contains(&Some(UpdateSource::NewestPair)),

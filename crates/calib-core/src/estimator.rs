@@ -63,7 +63,12 @@ pub struct EstimatorConfig {
     /// `gate_z_repeat` standard errors pooled, found by the searches of `repeat_frames` consecutive
     /// frames within `repeat_tol_deg` per rotation axis, passes the gate too. 0 frames: off.
     /// Only corrections of at least `repeat_min_deg` on some axis: the noise of a still mount moves
-    /// the window's optimum by about 0.1–0.2°, and would pass too.
+    /// the window's optimum by about 0.1–0.2°, and would pass too. Off by default since the
+    /// translation is estimated: on KITTI its changes were worse than what they replaced on average
+    /// (20 changes over 72 protocol seeds, 0.198° → 0.277°), and with the translation estimate it
+    /// took the extrinsic into the scene's second mode (0.5° in pitch and 0.75° in roll off) on
+    /// seeds 56 and 45; seeds 1–72 0.112° without it against 0.117° with it and
+    /// `odometry_escape_z` 2 (README).
     pub gate_z_repeat: f64,
     pub repeat_frames: usize,
     pub repeat_tol_deg: f64,
@@ -172,7 +177,10 @@ pub struct EstimatorConfig {
     pub odometry_trust_z: f64,
     /// A wider climb from the proposal, up to this much per axis (degrees), replaces the near one
     /// when the newest frame prefers it by `odometry_escape_z` standard errors: the way out of an
-    /// aliased extrinsic that the proposals would otherwise carry along (0: no wider climb).
+    /// aliased extrinsic that the proposals would otherwise carry along (0: no wider climb). At 2
+    /// standard errors it got seeds 46 and 61 out of an aliased first correction; with the
+    /// translation estimate they get out without it, and at 2 it took seeds 70, 27, 7 and 16 into
+    /// the scene's second mode at frame 50 (drive frame 14), so 5.
     pub odometry_escape_deg: f64,
     pub odometry_escape_z: f64,
     /// The translation's long-horizon estimate (see [`crate::translation`]): a grid of
@@ -217,7 +225,7 @@ impl Default for EstimatorConfig {
             gate_z_frame: 1.0,
             gate_z_translation: 10.0,
             gate_z_repeat: 5.0,
-            repeat_frames: 3,
+            repeat_frames: 0,
             repeat_tol_deg: 0.3,
             repeat_min_deg: 0.3,
             max_points_per_frame: 2000,
@@ -248,7 +256,7 @@ impl Default for EstimatorConfig {
             odometry_climb_z: 3.0,
             odometry_trust_z: 2.0,
             odometry_escape_deg: 0.75,
-            odometry_escape_z: 2.0,
+            odometry_escape_z: 5.0,
             translation_frames: 100,
             translation_min_frames: 30,
             translation_half: 4,
