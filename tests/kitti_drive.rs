@@ -16,13 +16,13 @@ fn kitti_without_drift_the_published_extrinsic_stays_within_noise() {
     );
 }
 
-/// One pass of the drive under the paper protocol, measured (the README's twelve-seed table has the
-/// three-loop numbers): seed 1 0.073° against 1.563° uncorrected; seed 14 0.116° against 1.049°
-/// (last round, before the proposal was trusted, 0.173° and 0.137°; with the odometry off 0.240° and
-/// 0.209°).
+/// One pass of the drive under the paper protocol, measured (the README's table has the three-loop
+/// numbers): seed 1 0.077° against 1.563° uncorrected; seed 14 0.135° against 1.049° (last round
+/// 0.073° and 0.116°; with the odometry off, two rounds ago, 0.240° and 0.209°).
 /// Seed 14 starts −1° on every axis in a stretch where single windows support the right correction
-/// by only 5.6–7.5 pooled standard errors, short of the gate's 8: without the consecutive-window path
-/// (`repeat_frames = 0`) it is never corrected and ends at 1.103°.
+/// by only 5.6–7.5 pooled standard errors, short of the gate's 8: the image-only build needed the
+/// consecutive-window path for it (without it 1.103°); the odometry's proposals and the refinement
+/// now correct it with that path off (the default).
 #[test]
 fn kitti_paper_protocol_is_tracked() {
     let source = FrameSource::kitti_raw(&kitti_drive()).expect("KITTI drive opens");

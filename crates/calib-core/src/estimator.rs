@@ -183,15 +183,15 @@ pub struct EstimatorConfig {
     /// the scene's second mode at frame 50 (drive frame 14), so 5.
     pub odometry_escape_deg: f64,
     pub odometry_escape_z: f64,
-    /// The translation's long-horizon estimate (see [`crate::translation`]): a grid of
-    /// `(2·translation_half + 1)³` cells `translation_step_m` apart around the initial translation,
-    /// each frame scored at every cell; the best cell over the last `translation_frames` frames
+    /// The translation's long-horizon estimate (see [`crate::translation`]): the cells of a
+    /// `translation_step_m` lattice within `translation_radius_m` of the initial translation (257
+    /// cells at 2 cm and 8 cm), each frame scored at every cell; the best cell over the last `translation_frames` frames
     /// (at least `translation_min_frames`) is published when it lies `translation_min_move_m` or
     /// more from the published translation and those frames prefer it by `translation_z` standard
     /// errors of their paired differences. 0 frames: off.
     pub translation_frames: usize,
     pub translation_min_frames: usize,
-    pub translation_half: usize,
+    pub translation_radius_m: f64,
     pub translation_step_m: f64,
     pub translation_min_move_m: f64,
     pub translation_z: f64,
@@ -259,10 +259,10 @@ impl Default for EstimatorConfig {
             odometry_escape_z: 5.0,
             translation_frames: 100,
             translation_min_frames: 30,
-            translation_half: 4,
+            translation_radius_m: 0.08,
             translation_step_m: 0.02,
             translation_min_move_m: 0.04,
-            translation_z: 3.0,
+            translation_z: 4.0,
         }
     }
 }
@@ -376,7 +376,7 @@ impl EstimatorConfig {
             "odometry_escape_z" => self.odometry_escape_z = v,
             "translation_frames" => self.translation_frames = v as usize,
             "translation_min_frames" => self.translation_min_frames = v as usize,
-            "translation_half" => self.translation_half = v as usize,
+            "translation_radius_m" => self.translation_radius_m = v,
             "translation_step_m" => self.translation_step_m = v,
             "translation_min_move_m" => self.translation_min_move_m = v,
             "translation_z" => self.translation_z = v,
@@ -677,7 +677,7 @@ impl Estimator {
             spare: 0,
             searcher: Searcher::new(),
             translation: TranslationProfile::new(
-                cfg.translation_half,
+                cfg.translation_radius_m,
                 cfg.translation_step_m,
                 cfg.translation_frames,
             ),

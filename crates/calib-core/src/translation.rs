@@ -1,10 +1,10 @@
 //! The translation's long-horizon estimate: one frame's lines locate the LiDAR to no better than
 //! ±10 cm, but the mount's translation barely changes, so the evidence of many frames adds up.
 //!
-//! Every frame scores its own points at a grid of translations around the initial extrinsic's (the
-//! rotation held at the one published); the scores of the last `rows` frames are kept, and the
-//! grid's best cell over them is proposed once the frames prefer it to the published translation by
-//! a paired margin.
+//! Every frame scores its own points at a ball of translations around the initial extrinsic's (the
+//! rotation turned along, see [`compensation`]); the scores of the last `rows` frames are kept, and
+//! the best cell over them is proposed once the frames prefer it to the published translation by a
+//! paired margin.
 
 use rayon::prelude::*;
 
@@ -13,7 +13,7 @@ use nalgebra::{Matrix2x3, Matrix3, UnitQuaternion, Vector3};
 use crate::geometry::{Intrinsics, Pose, Projection};
 use crate::score::{Stage, WindowFrame};
 
-/// The grid, its history of per-frame scores, and which cell is published.
+/// The cells, their history of per-frame scores, and which cell is published.
 pub struct TranslationProfile {
     /// Offsets of the cells from the initial translation (metres, camera frame).
     offsets: Vec<[f64; 3]>,
@@ -42,17 +42,22 @@ pub struct TranslationProposal {
 }
 
 impl TranslationProfile {
-    /// A `(2·half + 1)³` grid of `step_m` spacing, keeping `rows` frames (0: off).
-    pub fn new(half: usize, step_m: f64, rows: usize) -> Self {
-        let h = half as i64;
-        let mut offsets = Vec::with_capacity((2 * half + 1).pow(3));
+    /// The cells of a `step_m` lattice within `radius_m` of the initial translation, keeping `rows`
+    /// frames (0: off).
+    pub fn new(radius_m: f64, step_m: f64, rows: usize) -> Self {
+        let h = (radius_m / step_m).floor().max(0.0) as i64;
+        let mut offsets = Vec::with_capacity((2 * h as usize + 1).pow(3));
         for a in -h..=h {
             for b in -h..=h {
                 for c in -h..=h {
-                    offsets.push([a as f64 * step_m, b as f64 * step_m, c as f64 * step_m]);
+                    let o = [a as f64 * step_m, b as f64 * step_m, c as f64 * step_m];
+                    if vec3(o).norm() <= radius_m + 1e-9 {
+                        offsets.push(o);
+                    }
                 }
             }
         }
+        // The lattice is symmetric about its origin, which sits in the middle.
         let centre = offsets.len() / 2;
         TranslationProfile {
             history: vec![0.0; rows * offsets.len()],
@@ -67,12 +72,8 @@ impl TranslationProfile {
         }
     }
 
-    pub fn frames(&self) -> usize {
-        self.len
-    }
-
-    /// Forget the evidence and take the published translation as the grid's centre: another path
-    /// moved the translation, so the grid no longer sits where the frames were scored.
+    /// Forget the evidence and take the published translation as the cells' centre: another path
+    /// moved the translation, so the cells no longer sit where the frames were scored.
     pub fn restart(&mut self) {
         self.len = 0;
         self.head = 0;
@@ -282,6 +283,14 @@ mod tests {
     }
 
     #[test]
+    fn the_cells_fill_a_ball_about_the_initial_translation() {
+        let p = TranslationProfile::new(0.08, 0.02, 1);
+        assert_eq!(p.offsets.len(), 257);
+        assert_eq!(p.offsets[p.centre], [0.0; 3]);
+        assert!(p.offsets.iter().all(|o| vec3(*o).norm() <= 0.08 + 1e-9));
+    }
+
+    #[test]
     fn the_compensation_keeps_lines_at_one_depth_in_place() {
         // Only far lines: a lateral translation looks like a yaw there.
         let mut f = WindowFrame::new(10, 10, 100);
@@ -329,7 +338,7 @@ mod tests {
         let first = frame(0);
         let off = Vector3::new(0.04, -0.02, 0.0);
         let published = at_cell(&truth, &compensation(&first, &truth), off);
-        let mut profile = TranslationProfile::new(3, 0.02, 40);
+        let mut profile = TranslationProfile::new(0.06, 0.02, 40);
         for j in 0..12 {
             profile.observe(&frame(j), &K, &published, 0.65);
         }
@@ -347,7 +356,7 @@ mod tests {
         assert!(profile.proposal(13, 0.03, 3.0).is_none());
         assert!(profile.proposal(10, 0.06, 3.0).is_none());
         // At the truth, nothing to propose.
-        let mut still = TranslationProfile::new(3, 0.02, 40);
+        let mut still = TranslationProfile::new(0.06, 0.02, 40);
         for j in 0..12 {
             still.observe(&frame(j), &K, &truth, 0.65);
         }
