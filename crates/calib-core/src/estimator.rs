@@ -1191,7 +1191,7 @@ impl Estimator {
         }
         if self.cfg.translation_frames > 0 {
             // A rotation moves the translation with it (the changes are about the camera's centre);
-            // anything beyond that is a translation another path published, off the grid.
+            // anything beyond that is a translation another path published, off the cells.
             let r = self.accepted.rotation * before_update.rotation.inverse();
             let moved = self.accepted.translation.vector - r * before_update.translation.vector;
             if moved.norm() > 1e-6 {

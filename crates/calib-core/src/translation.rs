@@ -31,14 +31,14 @@ pub struct TranslationProfile {
     last_compensation: Matrix3<f64>,
 }
 
-/// Why a proposal was made: the cell and its paired margin over the published one.
+/// A proposed cell and its paired margin over the published one.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TranslationProposal {
+    cell: usize,
     /// Offset of the proposed translation from the published one (metres, camera frame).
     pub shift: [f64; 3],
     /// Mean per-frame gain over the kept frames, in its standard errors.
     pub z: f64,
-    pub frames: usize,
 }
 
 impl TranslationProfile {
@@ -123,13 +123,13 @@ impl TranslationProfile {
         if self.rows == 0 || self.len < min_frames.max(2) {
             return None;
         }
-        let best =
-            (0..self.sum.len()).fold(
-                self.current,
-                |b, i| {
-                    if self.sum[i] > self.sum[b] { i } else { b }
-                },
-            );
+        // Ties keep the published cell.
+        let mut best = self.current;
+        for (i, &s) in self.sum.iter().enumerate() {
+            if s > self.sum[best] {
+                best = i;
+            }
+        }
         let (a, c) = (self.offsets[best], self.offsets[self.current]);
         let shift = [a[0] - c[0], a[1] - c[1], a[2] - c[2]];
         if vec3(shift).norm() < min_move_m {
@@ -154,9 +154,9 @@ impl TranslationProfile {
             (false, false) => 0.0,
         };
         (margin >= z).then_some(TranslationProposal {
+            cell: best,
             shift,
             z: margin,
-            frames: self.len,
         })
     }
 
@@ -168,15 +168,7 @@ impl TranslationProfile {
 
     /// The proposal was published: its cell is now the current one.
     pub fn accept(&mut self, p: &TranslationProposal) {
-        let c = self.offsets[self.current];
-        let target = [c[0] + p.shift[0], c[1] + p.shift[1], c[2] + p.shift[2]];
-        if let Some(i) = self
-            .offsets
-            .iter()
-            .position(|o| (vec3(*o) - vec3(target)).norm() < 1e-9)
-        {
-            self.current = i;
-        }
+        self.current = p.cell;
     }
 }
 
