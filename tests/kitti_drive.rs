@@ -17,8 +17,8 @@ fn kitti_without_drift_the_published_extrinsic_stays_within_noise() {
 }
 
 /// One pass of the drive under the paper protocol, measured (the README's table has the three-loop
-/// numbers): seed 1 0.077° against 1.563° uncorrected; seed 14 0.135° against 1.049° (last round
-/// 0.073° and 0.116°; with the odometry off, two rounds ago, 0.240° and 0.209°).
+/// numbers): seed 1 0.075° against 1.563° uncorrected; seed 14 0.135° against 1.049° (last round
+/// 0.077° and 0.135°; with the odometry off, three rounds ago, 0.240° and 0.209°).
 /// Seed 14 starts −1° on every axis in a stretch where single windows support the right correction
 /// by only 5.6–7.5 pooled standard errors, short of the gate's 8: the image-only build needed the
 /// consecutive-window path for it (without it 1.103°); the odometry's proposals and the refinement
@@ -37,4 +37,21 @@ fn kitti_paper_protocol_is_tracked() {
             "seed {seed}: estimate {est:.3}° against {none:.3}° uncorrected"
         );
     }
+}
+
+/// Protocol seed 20, three loops: at frame 82 (drive frame 10) the window once moved a correct
+/// extrinsic 0.83° in roll into the scene's second mode, which the frames since the mount last
+/// moved object to (`window_z_older`). Measured: max 0.28° per axis over frames ≥ 10 (0.83° with
+/// `window_z_older` 0).
+#[test]
+fn kitti_window_keeps_out_of_the_second_mode_the_older_frames_refuse() {
+    let source = FrameSource::kitti_raw(&kitti_drive()).expect("KITTI drive opens");
+    let n = source.len() * 3;
+    let drift = Drift::paper(20, n as u64);
+    let r = run(&source, &drift, n);
+    let (max, _) = worst(&r.errors[10..]);
+    assert!(
+        max < 0.6,
+        "seed 20: max {max:.3}° per axis over frames >= 10"
+    );
 }

@@ -183,6 +183,14 @@ pub struct EstimatorConfig {
     /// the scene's second mode at frame 50 (drive frame 14), so 5.
     pub odometry_escape_deg: f64,
     pub odometry_escape_z: f64,
+    /// A window correction is refused when the kept frames since the mount last changed (across
+    /// the jumps the odometry proposed), older than the window, prefer the published extrinsic to
+    /// it by this many standard errors together: the mount did not move, so they are evidence
+    /// about the same extrinsic (0: off). On KITTI it refuses the window's jumps into the scene's
+    /// second mode at drive frames 8–10 (seeds 20, 26, 30: maxima 0.83°, 0.63°, 0.90° → 0.28°,
+    /// 0.41°, 0.50°); 72 protocol seeds 0.111° → 0.109°, 10 seeds changed, 6 of them better (1
+    /// standard error: the same).
+    pub window_z_older: f64,
     /// The translation's long-horizon estimate (see [`crate::translation`]): the cells of a
     /// `translation_step_m` lattice within `translation_radius_m` of the initial translation (257
     /// cells at 2 cm and 8 cm), each frame scored at every cell; the best cell over the last `translation_frames` frames
@@ -257,6 +265,7 @@ impl Default for EstimatorConfig {
             odometry_trust_z: 2.0,
             odometry_escape_deg: 0.75,
             odometry_escape_z: 5.0,
+            window_z_older: 2.0,
             translation_frames: 100,
             translation_min_frames: 30,
             translation_radius_m: 0.08,
@@ -374,6 +383,7 @@ impl EstimatorConfig {
             "odometry_trust_z" => self.odometry_trust_z = v,
             "odometry_escape_deg" => self.odometry_escape_deg = v,
             "odometry_escape_z" => self.odometry_escape_z = v,
+            "window_z_older" => self.window_z_older = v,
             "translation_frames" => self.translation_frames = v as usize,
             "translation_min_frames" => self.translation_min_frames = v as usize,
             "translation_radius_m" => self.translation_radius_m = v,
@@ -1041,7 +1051,20 @@ impl Estimator {
             let repeated =
                 self.cfg.repeat_frames > 0 && qualifies && seen >= self.cfg.repeat_frames;
             let pooled = full && each && total > z * se;
-            if pooled || repeated {
+            // The kept frames since the mount last changed, older than the window, saw the same
+            // mount: a correction of what was wrong all along is not one they object to.
+            let same_mount = self.mount_frames.min(m);
+            let older = &kept[m - same_mount.max(n)..m - n];
+            let objected = objected_by(
+                older,
+                &k,
+                &candidate,
+                &self.accepted,
+                stage,
+                alpha,
+                self.cfg.window_z_older,
+            );
+            if (pooled || repeated) && !objected {
                 let after = self.searcher.neighbourhood(
                     window,
                     &k,
@@ -1737,6 +1760,24 @@ fn window_gain(
     (each, total, var.sqrt())
 }
 
+/// `frames` prefer `published` to `candidate` by more than `z` standard errors of their paired
+/// differences together (`z` 0 or no frames: never).
+fn objected_by(
+    frames: &[&WindowFrame],
+    k: &Intrinsics,
+    candidate: &Pose,
+    published: &Pose,
+    stage: Stage,
+    alpha: f32,
+    z: f64,
+) -> bool {
+    if z <= 0.0 || frames.is_empty() {
+        return false;
+    }
+    let (_, total, se) = window_gain(frames, k, candidate, published, stage, alpha, 0.0);
+    total < -z * se
+}
+
 /// The LiDAR half of a frame: features of the current scan plus the previous ones, registered by NDT
 /// (owned apart from the image half so the two run side by side).
 struct LocalMap {
@@ -2016,6 +2057,42 @@ mod tests {
             );
             assert!(refused.is_none(), "trust_z {trust_z}: took {refused:?}");
         }
+    }
+
+    #[test]
+    fn older_frames_of_the_same_mount_object_to_a_wrong_correction_only() {
+        use crate::geometry::delta_pose;
+        let (est, truth) = synthetic_estimator(3);
+        let kept: Vec<WindowFrame> = est.order.iter().map(|&i| est.frames[i].clone()).collect();
+        let older: Vec<&WindowFrame> = kept.iter().collect();
+        let d = 0.5f64.to_radians();
+        let off = delta_pose(&Delta::new(d, -d, d, 0.0, 0.0, 0.0)) * truth;
+        let objects = |candidate: &Pose, published: &Pose, z: f64| {
+            objected_by(
+                &older,
+                &est.k,
+                candidate,
+                published,
+                Stage::Fine,
+                est.cfg.alpha,
+                z,
+            )
+        };
+        // Frames that saw the truth refuse a move away from it, and let a move to it pass.
+        assert!(objects(&off, &truth, 2.0));
+        assert!(!objects(&truth, &off, 2.0));
+        // Off, or no older frames: nothing refused.
+        assert!(!objects(&off, &truth, 0.0));
+        let none: [&WindowFrame; 0] = [];
+        assert!(!objected_by(
+            &none,
+            &est.k,
+            &off,
+            &truth,
+            Stage::Fine,
+            est.cfg.alpha,
+            2.0
+        ));
     }
 
     #[test]
