@@ -164,3 +164,24 @@ fn scene_optimum_runs_on_kitti() {
     );
     assert!(text.contains("fine map, whole recording"), "{text}");
 }
+
+#[test]
+fn score_along_puts_the_synthetic_truth_above_an_offset() {
+    let text = run_example(
+        "score_along",
+        &[
+            OsStr::new("synthetic"),
+            OsStr::new("to=0.5,-0.5,0.5,0,0.03,0"),
+        ],
+    );
+    let last = text.lines().last().unwrap_or_default();
+    // "… coarse A of N, fine B of N": on the synthetic street the truth tops every window.
+    let counts: Vec<usize> = last
+        .split(|c: char| !c.is_ascii_digit())
+        .filter_map(|s| s.parse().ok())
+        .collect();
+    assert!(
+        counts.len() == 4 && counts[1] > 0 && counts[0] == 0 && counts[2] == 0,
+        "unexpected summary {last:?}\n{text}"
+    );
+}
