@@ -1055,16 +1055,19 @@ impl Estimator {
             // mount: a correction of what was wrong all along is not one they object to.
             let same_mount = self.mount_frames.min(m);
             let older = &kept[m - same_mount.max(n)..m - n];
-            let objected = objected_by(
-                older,
-                &k,
-                &candidate,
-                &self.accepted,
-                stage,
-                alpha,
-                self.cfg.window_z_older,
-            );
-            if (pooled || repeated) && !objected {
+            // Scored only for a correction that passed the rest of the gate.
+            let objected = || {
+                objected_by(
+                    older,
+                    &k,
+                    &candidate,
+                    &self.accepted,
+                    stage,
+                    alpha,
+                    self.cfg.window_z_older,
+                )
+            };
+            if (pooled || repeated) && !objected() {
                 let after = self.searcher.neighbourhood(
                     window,
                     &k,
