@@ -141,9 +141,9 @@ fn kitti_drift_run_publishes_changes_that_help() {
     let n = src.len() * 3;
     let drift = Drift::paper(1, n as u64);
     let r = run(&src, &drift, n);
-    // Measured: 19 of 22 changes; the worst +0.16° geodesic (last round 21 of 22, +0.33°; three
-    // rounds ago, whose refinement restarted at every step, one of +0.73°, into the scene's second
-    // mode at drive frames 6–8, where the image-only build goes too). The image-only paths' own
+    // Measured: 21 of 22 changes; the worst +0.33° geodesic (last round the same; three rounds
+    // ago, whose refinement restarted at every step, one of +0.73°, into the scene's second mode
+    // at drive frames 6–8, where the image-only build goes too). The image-only paths' own
     // bound is the 0.45° of the newest-pair run below, which runs with the odometry off.
     assert_changes_help("KITTI paper protocol seed 1", &r, 0.8, 0.4);
     assert_each_source_helps("KITTI paper protocol seed 1", &r, 0.05);

@@ -1,7 +1,7 @@
 //! The estimator on the shared KITTI drive (real data; fails loudly when the data is missing).
 
 use calib_datasets::{Drift, FrameSource};
-use calib_system_tests::{kitti_drive, mean_axis_deg, run, worst};
+use calib_system_tests::{kitti_drive, mean_axis_deg, run, run_with, worst};
 
 #[test]
 fn kitti_without_drift_the_published_extrinsic_stays_within_noise() {
@@ -17,8 +17,8 @@ fn kitti_without_drift_the_published_extrinsic_stays_within_noise() {
 }
 
 /// One pass of the drive under the paper protocol, measured (the README's table has the three-loop
-/// numbers): seed 1 0.075° against 1.563° uncorrected; seed 14 0.135° against 1.049° (last round
-/// 0.077° and 0.135°; with the odometry off, three rounds ago, 0.240° and 0.209°).
+/// numbers): seed 1 0.077° against 1.563° uncorrected; seed 14 0.135° against 1.049° (the same
+/// last round; with the odometry off, three rounds ago, 0.240° and 0.209°).
 /// Seed 14 starts −1° on every axis in a stretch where single windows support the right correction
 /// by only 5.6–7.5 pooled standard errors, short of the gate's 8: the image-only build needed the
 /// consecutive-window path for it (without it 1.103°); the odometry's proposals and the refinement
@@ -53,5 +53,29 @@ fn kitti_window_keeps_out_of_the_second_mode_the_older_frames_refuse() {
     assert!(
         max < 0.6,
         "seed 20: max {max:.3}° per axis over frames >= 10"
+    );
+}
+
+/// The objection counts only frames the odometry carried across a jump: with the odometry off (a
+/// camera-side shift, which the LiDAR odometry cannot see, looks like this) nothing is carried, and
+/// frames from before an unseen shift must not hold back its correction. Measured with the
+/// odometry off, protocol seeds 1–12: the same 0.216° with and without the objection; when it also
+/// counted the uncarried frames since the last change, 0.267°.
+#[test]
+fn kitti_the_objection_leaves_the_image_only_paths_alone() {
+    let source = FrameSource::kitti_raw(&kitti_drive()).expect("KITTI drive opens");
+    let n = source.len() * 3;
+    let drift = Drift::paper(3, n as u64);
+    let mut cfg = source.estimator_config();
+    cfg.set("odometry_jump_deg", 0.0).expect("a known key");
+    let with = run_with(cfg.clone(), &source, &drift, n);
+    cfg.set("window_z_older", 0.0).expect("a known key");
+    let without = run_with(cfg, &source, &drift, n);
+    assert_eq!(with.published, without.published);
+    let est = mean_axis_deg(&with.errors, 10);
+    let none = mean_axis_deg(&with.uncorrected, 10);
+    assert!(
+        est < 0.5 * none,
+        "seed 3, image only: {est:.3}° against {none:.3}° uncorrected"
     );
 }

@@ -1051,10 +1051,18 @@ impl Estimator {
             let repeated =
                 self.cfg.repeat_frames > 0 && qualifies && seen >= self.cfg.repeat_frames;
             let pooled = full && each && total > z * se;
-            // The kept frames since the mount last changed, older than the window, saw the same
-            // mount: a correction of what was wrong all along is not one they object to.
+            // The kept frames the odometry carried across its last jump saw the same mount (turned
+            // by the jump): a correction of what was wrong all along is not one they object to.
+            // Only those: frames from before the last change that were not carried may have seen
+            // a mount that moved where the odometry could not see it (a camera-side shift), and
+            // the frames since the change are the window's own evidence.
             let same_mount = self.mount_frames.min(m);
-            let older = &kept[m - same_mount.max(n)..m - n];
+            let since_change = if self.epoch > 0 {
+                self.epoch.min(m).max(n)
+            } else {
+                same_mount.max(n)
+            };
+            let older = &kept[m - same_mount.max(since_change)..m - since_change];
             // Scored only for a correction that passed the rest of the gate.
             let objected = || {
                 objected_by(
