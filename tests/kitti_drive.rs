@@ -40,8 +40,8 @@ fn kitti_paper_protocol_is_tracked() {
 }
 
 /// Protocol seed 20, three loops: at frame 82 (drive frame 10) the window once moved a correct
-/// extrinsic 0.83° in roll into the scene's second mode, which the frames since the mount last
-/// moved object to (`window_z_older`). Measured: max 0.28° per axis over frames ≥ 10 (0.83° with
+/// extrinsic 0.83° in roll into the scene's second mode, which the frames the odometry carried
+/// across its jump at frame 80 object to (`window_z_older`). Measured: max 0.28° per axis over frames ≥ 10 (0.83° with
 /// `window_z_older` 0).
 #[test]
 fn kitti_window_keeps_out_of_the_second_mode_the_older_frames_refuse() {

@@ -183,13 +183,14 @@ pub struct EstimatorConfig {
     /// the scene's second mode at frame 50 (drive frame 14), so 5.
     pub odometry_escape_deg: f64,
     pub odometry_escape_z: f64,
-    /// A window correction is refused when the kept frames since the mount last changed (across
-    /// the jumps the odometry proposed), older than the window, prefer the published extrinsic to
-    /// it by this many standard errors together: the mount did not move, so they are evidence
-    /// about the same extrinsic (0: off). On KITTI it refuses the window's jumps into the scene's
-    /// second mode at drive frames 8–10 (seeds 20, 26, 30: maxima 0.83°, 0.63°, 0.90° → 0.28°,
-    /// 0.41°, 0.50°); 72 protocol seeds 0.111° → 0.109°, 10 seeds changed, 6 of them better (1
-    /// standard error: the same).
+    /// A window correction is refused when the kept frames the odometry carried across its last
+    /// jump prefer the published extrinsic to it by this many standard errors together: the mount
+    /// did not move since, so they are evidence about the same extrinsic (0: off). On KITTI it
+    /// refuses the window's jumps into the scene's second mode at drive frames 8–10 (seeds 20,
+    /// 26, 30: maxima 0.83°, 0.63°, 0.90° → 0.28°, 0.41°, 0.50°); 72 protocol seeds 0.111° →
+    /// 0.109°, 9 seeds changed, 6 of them better. Frames it did not carry do not count: they may
+    /// have seen a camera-side shift the odometry cannot see (counting them, the odometry-off runs
+    /// of seeds 1–12 went 0.216° → 0.267°).
     pub window_z_older: f64,
     /// The translation's long-horizon estimate (see [`crate::translation`]): the cells of a
     /// `translation_step_m` lattice within `translation_radius_m` of the initial translation (257
