@@ -12,9 +12,9 @@
 //! [KEY=VALUE…]` (the keys of `EstimatorConfig::set`).
 
 use anyhow::{Context, Result};
+use calib_core::Estimator;
 use calib_core::geometry::{Delta, Pose, perturb};
 use calib_core::score::Stage;
-use calib_core::{Estimator, ScanView};
 use calib_datasets::FrameSource;
 use rayon::prelude::*;
 
@@ -92,13 +92,7 @@ fn main() -> Result<()> {
     let mut windows = 0usize;
 
     for j in 0..frames {
-        let f = source.load(j)?;
-        est.update(
-            &f.image.view(),
-            &ScanView { points: &f.scan },
-            f.stamp_s,
-            j as u64,
-        )?;
+        calib_examples::feed(&mut est, &source, j)?;
         if j + 1 < window {
             continue;
         }

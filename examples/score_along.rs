@@ -11,9 +11,9 @@
 //! has.
 
 use anyhow::{Context, Result, bail};
+use calib_core::Estimator;
 use calib_core::geometry::{Delta, perturb};
 use calib_core::score::Stage;
-use calib_core::{Estimator, ScanView};
 use calib_datasets::FrameSource;
 
 /// `n` comma-separated numbers (or `n_alt` of them), naming the key on error.
@@ -74,13 +74,7 @@ fn main() -> Result<()> {
     let mut above = [0usize; 2];
     let mut windows = 0usize;
     for j in 0..source.len() {
-        let f = source.load(j)?;
-        est.update(
-            &f.image.view(),
-            &ScanView { points: &f.scan },
-            f.stamp_s,
-            j as u64,
-        )?;
+        calib_examples::feed(&mut est, &source, j)?;
         if j + 1 < cfg.window {
             continue;
         }

@@ -7,9 +7,9 @@
 //! (the keys of `EstimatorConfig::set`).
 
 use anyhow::Result;
+use calib_core::Estimator;
 use calib_core::geometry::{Delta, Pose, perturb};
 use calib_core::score::Stage;
-use calib_core::{Estimator, ScanView};
 use calib_datasets::FrameSource;
 
 fn main() -> Result<()> {
@@ -46,13 +46,7 @@ fn main() -> Result<()> {
     let mut est = Estimator::new(cfg.clone(), source.intrinsics(), t);
     let mut shares = [Vec::new(), Vec::new()];
     for j in 0..source.len() {
-        let f = source.load(j)?;
-        est.update(
-            &f.image.view(),
-            &ScanView { points: &f.scan },
-            f.stamp_s,
-            j as u64,
-        )?;
+        calib_examples::feed(&mut est, &source, j)?;
         if j + 1 < cfg.window {
             continue;
         }

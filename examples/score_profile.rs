@@ -8,9 +8,9 @@
 //! `steps=S` (profile steps of S·0.25° / S·2.5 cm instead of 0.25° / 2.5 cm).
 
 use anyhow::{Context, Result};
+use calib_core::Estimator;
 use calib_core::geometry::{Delta, perturb};
 use calib_core::score::Stage;
-use calib_core::{Estimator, ScanView};
 use calib_datasets::FrameSource;
 
 fn main() -> Result<()> {
@@ -50,13 +50,7 @@ fn main() -> Result<()> {
     }
     let mut est = Estimator::new(cfg, source.intrinsics(), t);
     for j in start..(start + frames).min(source.len()) {
-        let f = source.load(j)?;
-        let r = est.update(
-            &f.image.view(),
-            &ScanView { points: &f.scan },
-            f.stamp_s,
-            j as u64,
-        )?;
+        let r = calib_examples::feed(&mut est, &source, j)?;
         println!(
             "frame {j}: {} h / {} v line points, {} segments, lidar {:?}",
             r.points_h, r.points_v, r.image.segments_kept, r.lidar
