@@ -283,6 +283,10 @@ pub struct FrameFiles {
     pub scan: PathBuf,
     /// Seconds since the first frame of the drive (10 Hz index when no timestamps are present).
     pub stamp_s: f64,
+    /// How long after the image's capture the scan's sweep ended (seconds), when the drive has
+    /// both `image_02/timestamps.txt` and `velodyne_points/timestamps_end.txt`: a driver
+    /// publishes a scan at its sweep's end, so the image is there first (about 40 ms on KITTI).
+    pub scan_lag_s: Option<f64>,
 }
 
 /// A KITTI raw drive (camera 2 + Velodyne).
@@ -303,6 +307,8 @@ impl RawDrive {
         let images = list_stems(&img_dir, "png")?;
         let scans = list_stems(&velo_dir, "bin")?;
         let stamps = read_timestamps(&root.join("velodyne_points").join("timestamps.txt"))?;
+        let image_stamps = read_stamps(&root.join("image_02").join("timestamps.txt"))?;
+        let end_stamps = read_stamps(&root.join("velodyne_points").join("timestamps_end.txt"))?;
         let mut frames = Vec::new();
         for (i, (stem, image)) in images.iter().enumerate() {
             let Some(scan) = scans.get(stem) else {
@@ -321,11 +327,19 @@ impl RawDrive {
                 },
                 None => index as f64 * 0.1,
             };
+            let scan_lag_s = match (&image_stamps, &end_stamps) {
+                (Some(im), Some(end)) => match (im.get(index), end.get(index)) {
+                    (Some(a), Some(b)) => Some(seconds_between(*a, *b)),
+                    _ => None,
+                },
+                _ => None,
+            };
             frames.push(FrameFiles {
                 stem: stem.clone(),
                 image: image.clone(),
                 scan: scan.clone(),
                 stamp_s,
+                scan_lag_s,
             });
         }
         if frames.is_empty() {
@@ -417,6 +431,17 @@ fn list_stems(
 
 /// `YYYY-MM-DD HH:MM:SS.fffffffff` lines to seconds since the first line; `None` if the file is absent.
 fn read_timestamps(path: &Path) -> Result<Option<Vec<f64>>, ReadError> {
+    Ok(read_stamps(path)?.map(|stamps| {
+        let first = stamps.first().copied().unwrap_or((0, 0.0));
+        stamps
+            .into_iter()
+            .map(|t| seconds_between(first, t))
+            .collect()
+    }))
+}
+
+/// The lines of a timestamp file as `(day number, seconds of day)`; `None` if the file is absent.
+fn read_stamps(path: &Path) -> Result<Option<Vec<(i64, f64)>>, ReadError> {
     if !path.is_file() {
         return Ok(None);
     }
@@ -431,12 +456,11 @@ fn read_timestamps(path: &Path) -> Result<Option<Vec<f64>>, ReadError> {
             .ok_or_else(|| ReadError::at_line(path, i + 1, format!("bad timestamp {line:?}")))?;
         out.push(t);
     }
-    let (d0, s0) = out.first().copied().unwrap_or((0, 0.0));
-    Ok(Some(
-        out.into_iter()
-            .map(|(d, s)| (d - d0) as f64 * 86400.0 + (s - s0))
-            .collect(),
-    ))
+    Ok(Some(out))
+}
+
+fn seconds_between((d0, s0): (i64, f64), (d1, s1): (i64, f64)) -> f64 {
+    (d1 - d0) as f64 * 86400.0 + (s1 - s0)
 }
 
 /// `(day number, seconds of day)`: kept apart so nanosecond digits survive in an f64.
@@ -486,6 +510,7 @@ impl ObjectFolder {
                     image: image.clone(),
                     scan: scan.clone(),
                     stamp_s: i as f64 * 0.1,
+                    scan_lag_s: None,
                 },
                 calib,
             ));

@@ -43,6 +43,15 @@ fn raw_drive_opens_with_timestamps_and_calibration() {
     assert_eq!(d.frames[0].stem, "0000000000");
     let dt = d.frames[1].stamp_s - d.frames[0].stamp_s;
     assert!((dt - 0.1).abs() < 0.01, "10 Hz timestamps, got {dt}");
+    // Camera 2 fires as the sweep passes forward; the sweep ends about half a turn later.
+    for f in &d.frames {
+        let lag = f.scan_lag_s.expect("image and sweep-end timestamps");
+        assert!(
+            (0.03..0.06).contains(&lag),
+            "{}: scan ends {lag} s after the image",
+            f.stem
+        );
+    }
     let k = d.calibration.intrinsics;
     assert_eq!((k.width, k.height), (1242, 375));
     assert!((k.fx - 721.5377).abs() < 1e-3);

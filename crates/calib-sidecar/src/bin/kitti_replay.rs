@@ -37,6 +37,12 @@ struct Args {
     /// Frames per second, `recorded` (the drive's timestamps) or `max` (as fast as possible).
     #[arg(long, default_value = "10")]
     rate: String,
+    /// When each scan is published after its image: `recorded` (the drive's sweep end after the
+    /// image's capture, about 40 ms on KITTI, as a driver publishes a scan when its sweep ends;
+    /// 0 where the drive has no such timestamps, and for the synthetic street) or milliseconds.
+    /// With `--rate max`, back to back.
+    #[arg(long, default_value = "recorded")]
+    scan_lag: String,
     /// Replay the range this many times back to back; scans are numbered from 0 across loops.
     #[arg(long, default_value_t = 1)]
     loops: usize,
@@ -89,9 +95,24 @@ fn parse_rate(s: &str) -> Result<Rate> {
     })
 }
 
+/// `None`: the drive's own lag.
+fn parse_scan_lag(s: &str) -> Result<Option<Duration>> {
+    if s == "recorded" {
+        return Ok(None);
+    }
+    let ms: f64 = s
+        .parse()
+        .with_context(|| format!("--scan-lag {s:?}: expected recorded or milliseconds"))?;
+    if !(ms.is_finite() && (0.0..1000.0).contains(&ms)) {
+        bail!("--scan-lag {s:?}: must be 0 to 1000 ms");
+    }
+    Ok(Some(Duration::from_secs_f64(ms * 1e-3)))
+}
+
 fn run(args: Args) -> Result<()> {
     let prefix = Prefix::new(&args.prefix)?;
     let rate = parse_rate(&args.rate)?;
+    let scan_lag = parse_scan_lag(&args.scan_lag)?;
     if args.loops == 0 {
         bail!("--loops must be at least 1");
     }
@@ -195,12 +216,21 @@ fn run(args: Args) -> Result<()> {
             }
         };
         if let Some(t) = wait_until {
-            let now = Instant::now();
-            if t > now {
-                std::thread::sleep(t - now);
-            }
+            sleep_until(t);
         }
         let stamp_ns = (stamp_s * 1e9).round() as u64;
+        // Clamped below the frame period: a scan must not come after the next frame's image.
+        let lag = match (&rate, scan_lag, &source) {
+            (Rate::Max, _, _) => Duration::ZERO,
+            (_, Some(l), _) => l,
+            (_, None, FrameSource::Kitti(drive)) => {
+                drive.frames[j].scan_lag_s.map_or(Duration::ZERO, |l| {
+                    Duration::from_secs_f64(l.clamp(0.0, 0.09))
+                })
+            }
+            (_, None, FrameSource::Synthetic { .. }) => Duration::ZERO,
+        };
+        let image_due = wait_until.unwrap_or_else(Instant::now);
         let scan_seq = producer.next_scan_sequence();
         truth.publish(scan_seq, pose_to_row_major(&(d * t_calib)))?;
         match (&source, synthetic) {
@@ -225,6 +255,7 @@ fn run(args: Args) -> Result<()> {
                     .with_context(|| format!("reading {}", files.scan.display()))?;
                 let n = check_velodyne_bin(&bytes)
                     .map_err(|e| anyhow::anyhow!("{}: {e}", files.scan.display()))?;
+                sleep_until(image_due + lag);
                 // Parsed, drifted and written into shared memory in one pass.
                 producer
                     .publish_scan_with(n, stamp_ns, |i| m.apply(velodyne_point(&bytes, i)))
@@ -248,6 +279,7 @@ fn run(args: Args) -> Result<()> {
                     },
                 )?;
                 let pts = &frame.scan;
+                sleep_until(image_due + lag);
                 producer.publish_scan_with(pts.len(), stamp_ns, |i| m.apply(pts[i]))?;
             }
         }
@@ -265,4 +297,11 @@ fn run(args: Args) -> Result<()> {
         "replay done"
     );
     Ok(())
+}
+
+fn sleep_until(t: Instant) {
+    let now = Instant::now();
+    if t > now {
+        std::thread::sleep(t - now);
+    }
 }
