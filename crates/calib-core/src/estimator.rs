@@ -569,6 +569,53 @@ pub struct Prepared {
     pub local_map: LocalMapStatus,
 }
 
+/// The next frame's image stage (see [`Estimator::stages`]): line segments, distance transforms and
+/// score maps, written into the slot the next frame takes.
+pub struct ImageStage<'a> {
+    features: &'a mut ImageFeatures,
+    maps: &'a mut ScoreMaps,
+    row_start: usize,
+}
+
+impl ImageStage<'_> {
+    pub fn run(&mut self, image: &ImageView<'_>) -> Result<ImageStats, UpdateError> {
+        self.features
+            .process(image, self.row_start, self.maps)
+            .map_err(UpdateError::Image)
+    }
+
+    /// [`ImageStage::run`] in two halves: the line segments of `image` (most of the time) …
+    pub fn detect(&mut self, image: &ImageView<'_>) -> Result<(), UpdateError> {
+        self.features
+            .detect(image, self.row_start)
+            .map_err(UpdateError::Image)
+    }
+
+    /// … and the maps from them, best run just before the search (see [`ImageFeatures::render`]).
+    pub fn render(&mut self) -> Result<ImageStats, UpdateError> {
+        self.features.render(self.maps).map_err(UpdateError::Image)
+    }
+}
+
+/// The next frame's LiDAR stage (see [`Estimator::stages`]): line points, NDT registration against
+/// the local map.
+pub struct LidarStage<'a> {
+    local: &'a mut LocalMap,
+    k: Intrinsics,
+    extrinsic: Pose,
+}
+
+impl LidarStage<'_> {
+    pub fn run(
+        &mut self,
+        scan: &ScanView<'_>,
+        stamp_s: f64,
+    ) -> Result<(LidarStats, LocalMapStatus), UpdateError> {
+        LidarFeatures::validate(scan).map_err(UpdateError::Scan)?;
+        Ok(self.local.ingest(scan, stamp_s, &self.k, &self.extrinsic))
+    }
+}
+
 /// Why a frame was refused (the estimator's state is unchanged).
 #[derive(Clone, Debug, PartialEq)]
 pub enum UpdateError {
@@ -810,33 +857,68 @@ impl Estimator {
     ) -> Result<Prepared, UpdateError> {
         LidarFeatures::validate(scan).map_err(UpdateError::Scan)?;
         self.image.check(image).map_err(UpdateError::Image)?;
-        let spare = self.spare;
-        let (k, accepted, row_start) = (self.k, self.accepted, self.row_start);
-        let Estimator {
-            image: imf,
-            frames,
-            local,
-            ..
-        } = self;
-        let maps = &mut frames[spare].maps;
-        let (img_res, (lidar, local_map)) = rayon::join(
-            || imf.process(image, row_start, maps),
-            || local.ingest(scan, stamp_s, &k, &accepted),
-        );
-        let image = img_res.map_err(UpdateError::Image)?;
+        let (mut img, mut lidar) = self.stages();
+        let (image, lidar) = rayon::join(|| img.run(image), || lidar.run(scan, stamp_s));
+        let (lidar, local_map) = lidar?;
         Ok(Prepared {
-            image,
+            image: image?,
             lidar,
             local_map,
         })
     }
 
+    /// The rest of a frame whose image's line segments [`ImageStage::detect`] already found: its
+    /// maps beside the LiDAR stage. On error the estimator's state is unchanged.
+    pub fn prepare_detected(
+        &mut self,
+        scan: &ScanView<'_>,
+        stamp_s: f64,
+    ) -> Result<Prepared, UpdateError> {
+        LidarFeatures::validate(scan).map_err(UpdateError::Scan)?;
+        if !self.image.has_detection() {
+            return Err(UpdateError::Image(ImageError::NotDetected));
+        }
+        let (mut img, mut lidar) = self.stages();
+        let (image, lidar) = rayon::join(|| img.render(), || lidar.run(scan, stamp_s));
+        let (lidar, local_map) = lidar?;
+        Ok(Prepared {
+            image: image?,
+            lidar,
+            local_map,
+        })
+    }
+
+    /// The two feature stages of the next frame as separate borrows, to run at different times or
+    /// on different threads (a camera frame that arrives before its scan has its image stage run
+    /// while the scan is still being swept); [`Estimator::search`] then takes their results.
+    pub fn stages(&mut self) -> (ImageStage<'_>, LidarStage<'_>) {
+        let Estimator {
+            image,
+            frames,
+            local,
+            spare,
+            row_start,
+            k,
+            accepted,
+            ..
+        } = self;
+        (
+            ImageStage {
+                features: image,
+                maps: &mut frames[*spare].maps,
+                row_start: *row_start,
+            },
+            LidarStage {
+                local,
+                k: *k,
+                extrinsic: *accepted,
+            },
+        )
+    }
+
     /// The image stage alone (for per-stage timing); pair it with [`Estimator::prepare_lidar`].
     pub fn prepare_image(&mut self, image: &ImageView<'_>) -> Result<ImageStats, UpdateError> {
-        let spare = self.spare;
-        self.image
-            .process(image, self.row_start, &mut self.frames[spare].maps)
-            .map_err(UpdateError::Image)
+        self.stages().0.run(image)
     }
 
     /// The LiDAR stage alone: features, NDT registration, local map.
@@ -845,9 +927,7 @@ impl Estimator {
         scan: &ScanView<'_>,
         stamp_s: f64,
     ) -> Result<(LidarStats, LocalMapStatus), UpdateError> {
-        LidarFeatures::validate(scan).map_err(UpdateError::Scan)?;
-        let (k, accepted) = (self.k, self.accepted);
-        Ok(self.local.ingest(scan, stamp_s, &k, &accepted))
+        self.stages().1.run(scan, stamp_s)
     }
 
     /// The search stage on a prepared frame: select its points, push it into the window, detect,

@@ -51,6 +51,8 @@ pub enum ImageError {
     },
     /// The line detector refused the image.
     LineDetector(crate::lsd::LsdError),
+    /// Maps asked for with no image detected since the last ones.
+    NotDetected,
 }
 
 impl std::fmt::Display for ImageError {
@@ -71,6 +73,7 @@ impl std::fmt::Display for ImageError {
                 "image buffer of {len} bytes with stride {stride} cannot hold {width}x{height} pixels"
             ),
             ImageError::LineDetector(e) => write!(f, "line detector: {e}"),
+            ImageError::NotDetected => write!(f, "no image detected since the last maps"),
         }
     }
 }
@@ -232,6 +235,8 @@ pub struct ImageFeatures {
     segments: Vec<[f32; 4]>,
     lsd: LineDetector,
     lsd_offset: f64,
+    /// What [`ImageFeatures::detect`] left for [`ImageFeatures::render`]: segments found, first row.
+    detected: Option<(usize, usize)>,
 }
 
 /// Scratch of one class: the 1-D transform's envelope, and the box means' row sums and
@@ -299,6 +304,7 @@ impl ImageFeatures {
             segments: Vec::with_capacity(4096),
             lsd: LineDetector::new(w, h, cfg_scale),
             lsd_offset: lsd_subsample_offset(cfg_scale),
+            detected: None,
         }
     }
 
@@ -356,6 +362,14 @@ impl ImageFeatures {
         row_start: usize,
         maps: &mut ScoreMaps,
     ) -> Result<ImageStats, ImageError> {
+        self.detect(image, row_start)?;
+        self.render(maps)
+    }
+
+    /// The first half of [`ImageFeatures::process`]: the line segments (LSD, most of the stage's
+    /// time). [`ImageFeatures::render`] then makes the maps from them.
+    pub fn detect(&mut self, image: &ImageView<'_>, row_start: usize) -> Result<(), ImageError> {
+        self.detected = None;
         self.check(image)?;
         let row_start = row_start.min(self.height.saturating_sub(16));
         self.fill_gray(image);
@@ -387,6 +401,22 @@ impl ImageFeatures {
             self.segments
                 .push([s.x1 - off, y1 - off, s.x2 - off, y2 - off]);
         }
+        self.detected = Some((segments_detected, row_start));
+        Ok(())
+    }
+
+    /// Whether [`ImageFeatures::detect`] left segments for [`ImageFeatures::render`].
+    pub fn has_detection(&self) -> bool {
+        self.detected.is_some()
+    }
+
+    /// The second half of [`ImageFeatures::process`]: the detected segments rendered, their
+    /// distance transforms and the score maps. Run it just before the search where that can be:
+    /// the search reads the maps, and with the LiDAR stage run in between (pushing them out of the
+    /// cache, as it seems) the estimator bench's search took p50 28.8 ms against 24.8 ms.
+    pub fn render(&mut self, maps: &mut ScoreMaps) -> Result<ImageStats, ImageError> {
+        let (segments_detected, row_start) = self.detected.take().ok_or(ImageError::NotDetected)?;
+        let w = self.width;
         let line_pixels = self.render_lines(row_start);
         let top = row_start * w;
         let radii = [

@@ -17,9 +17,9 @@ pub mod search;
 pub mod translation;
 
 pub use estimator::{
-    CalibrationState, Estimator, EstimatorConfig, FrameReport, LocalMapStatus, Prepared, SetError,
-    UnknownKey, UpdateError, UpdateSource,
+    CalibrationState, Estimator, EstimatorConfig, FrameReport, ImageStage, LidarStage,
+    LocalMapStatus, Prepared, SetError, UnknownKey, UpdateError, UpdateSource,
 };
 pub use geometry::{Intrinsics, Pose, PoseError};
-pub use image_features::{ImageView, PixelFormat};
-pub use lidar_features::ScanView;
+pub use image_features::{ImageStats, ImageView, PixelFormat};
+pub use lidar_features::{LidarStats, ScanView};

@@ -1,0 +1,69 @@
+//! The ways a frame's feature stages can be run — side by side ([`Estimator::update`]), one after
+//! the other, or the line segments first and the rest once the scan is there (the daemon, when an
+//! image comes before its scan) — give the same estimates, bit for bit.
+
+use calib_core::geometry::{Delta, perturb, pose_to_row_major};
+use calib_core::{Estimator, EstimatorConfig, Prepared, ScanView};
+use calib_datasets::SyntheticWorld;
+
+#[test]
+fn every_way_of_running_the_feature_stages_gives_the_same_estimates() {
+    let world = SyntheticWorld::new(2);
+    // Off by a degree and a few centimetres, so the searches move and the gate decides.
+    let start = perturb(
+        &world.t_cam_lidar,
+        &Delta::new(0.012, -0.015, 0.01, 0.03, -0.02, 0.02),
+    );
+    let new = || Estimator::new(EstimatorConfig::default(), world.intrinsics, start);
+    let (mut together, mut in_turn, mut lines_first) = (new(), new(), new());
+    let mut updates = 0;
+    for i in 0..12 {
+        let f = world.frame(i);
+        let image = f.image.view();
+        let scan = ScanView { points: &f.scan };
+        let a = together
+            .update(&image, &scan, f.stamp_s, i as u64)
+            .expect("frame");
+
+        let image_stats = in_turn.prepare_image(&image).expect("image");
+        let (lidar, local_map) = in_turn.prepare_lidar(&scan, f.stamp_s).expect("scan");
+        let b = in_turn.search(
+            i as u64,
+            Prepared {
+                image: image_stats,
+                lidar,
+                local_map,
+            },
+        );
+
+        lines_first.stages().0.detect(&image).expect("lines");
+        let prepared = lines_first
+            .prepare_detected(&scan, f.stamp_s)
+            .expect("scan");
+        let c = lines_first.search(i as u64, prepared);
+
+        let bits =
+            |r: &calib_core::FrameReport| pose_to_row_major(&r.extrinsic).map(|v| v.to_bits());
+        assert_eq!(bits(&a), bits(&b), "frame {i}: one stage after the other");
+        assert_eq!(bits(&a), bits(&c), "frame {i}: lines first");
+        assert_eq!((a.state, a.update), (c.state, c.update), "frame {i}");
+        assert_eq!(a.confidence.to_bits(), c.confidence.to_bits(), "frame {i}");
+        updates += a.update.is_some() as usize;
+    }
+    assert!(updates > 0, "the searches never moved: nothing compared");
+}
+
+#[test]
+fn maps_without_detected_lines_are_refused() {
+    let world = SyntheticWorld::new(2);
+    let mut est = Estimator::new(
+        EstimatorConfig::default(),
+        world.intrinsics,
+        world.t_cam_lidar,
+    );
+    let f = world.frame(0);
+    let err = est
+        .prepare_detected(&ScanView { points: &f.scan }, f.stamp_s)
+        .expect_err("no lines were detected");
+    assert!(err.to_string().contains("no image detected"), "{err}");
+}
