@@ -128,6 +128,14 @@ fn kitti_replay_through_the_sidecar_gives_the_offline_estimates() {
         "every frame processed or counted as dropped: {lat}"
     );
     assert!(lat["update"]["p99_ms"].as_f64().expect("p99") > 0.0);
+    // The replay publishes each scan at its sweep's end, ~40 ms after its image: the daemon finds
+    // the image's line segments meanwhile (after the first frame, which shows it the lead), and
+    // the estimates compared below are those of that path.
+    let ahead = c["images_prepared_ahead"].as_u64().expect("count") as usize;
+    assert!(
+        ahead * 2 >= processed,
+        "{ahead} of {processed} frames: {lat}"
+    );
 
     // Contract keys, and frames in order.
     let mut last = None;

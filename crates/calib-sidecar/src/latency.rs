@@ -9,7 +9,8 @@ use serde::Serialize;
 pub struct StageTimes {
     /// LiDAR scan published → the worker starts on it (transport, pairing, queueing).
     pub wait_us: u64,
-    /// Image and LiDAR features, NDT, local map.
+    /// Image and LiDAR features, NDT, local map (the LiDAR stage alone when the image stage ran
+    /// ahead, before the scan arrived: that time is in [`Latency::record_lines_ahead`]).
     pub features_us: u64,
     /// Window, detection, adaptive search, gate.
     pub search_us: u64,
@@ -35,6 +36,9 @@ pub struct Counters {
     pub rejected: u64,
     /// Scans with no camera frame within the pairing tolerance.
     pub unpaired_scans: u64,
+    /// Processed pairs whose image was worked on before their scan arrived (its line segments, or
+    /// the whole image stage when the scan came late).
+    pub images_prepared_ahead: u64,
     /// Sequence numbers going backwards or repeating (a restarted producer, a replay seam).
     pub sequence_resets: u64,
     pub extrinsics_published: u64,
@@ -49,6 +53,7 @@ pub struct Latency {
     search: Histogram<u64>,
     publish: Histogram<u64>,
     total: Histogram<u64>,
+    lines_ahead: Histogram<u64>,
     rss_start_kib: Option<u64>,
     rss_last_kib: Option<u64>,
     rss_max_kib: u64,
@@ -71,6 +76,9 @@ pub struct LatencyReport {
     pub features: Percentiles,
     pub search: Percentiles,
     pub publish: Percentiles,
+    /// Camera frame taken → its scan taken, for frames whose line segments were found while their
+    /// scan was still to come (not part of `update`, which starts at the scan's publish).
+    pub lines_ahead: Percentiles,
     pub counters: Counters,
     /// Resident memory of the daemon after the first and the last processed frame, and the largest
     /// seen (sampled every frame), KiB.
@@ -98,6 +106,7 @@ impl Latency {
             search: histogram(),
             publish: histogram(),
             total: histogram(),
+            lines_ahead: histogram(),
             rss_start_kib: None,
             rss_last_kib: None,
             rss_max_kib: 0,
@@ -118,6 +127,11 @@ impl Latency {
         }
     }
 
+    /// How long a frame's line segments were worked on before its scan came.
+    pub fn record_lines_ahead(&mut self, us: u64) {
+        self.lines_ahead.saturating_record(us.max(1));
+    }
+
     pub fn report(&self, counters: Counters) -> LatencyReport {
         let p = |h: &Histogram<u64>| Percentiles {
             count: h.len(),
@@ -132,6 +146,7 @@ impl Latency {
             features: p(&self.features),
             search: p(&self.search),
             publish: p(&self.publish),
+            lines_ahead: p(&self.lines_ahead),
             counters,
             rss_first_frame_kib: self.rss_start_kib,
             rss_last_frame_kib: self.rss_last_kib,

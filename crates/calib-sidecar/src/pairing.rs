@@ -84,42 +84,68 @@ impl<C: Stamped, S: Stamped> Pairer<C, S> {
         }
     }
 
-    /// Forget the pending scan (its producer restarted); camera frames stay, the newest of them may
-    /// belong to the restarted producer's first scan.
+    /// The newest camera frame waiting for its scan.
+    pub fn newest_camera(&self) -> Option<&C> {
+        self.cameras.back()
+    }
+
+    /// The scan waiting for its camera frame.
+    pub fn pending_scan(&self) -> Option<&S> {
+        self.scan.as_ref()
+    }
+
+    /// Give up on the pending scan (counted as unpaired): at shutdown, or once a newer scan was
+    /// paired (its camera frame is gone; left waiting it would pair with a replay's next loop).
     pub fn clear_scan(&mut self) {
         if self.scan.take().is_some() {
             self.unpaired_scans += 1;
         }
     }
+
+    /// Take the newest camera frame out (to work on it; [`Pairer::push_camera`] puts it back).
+    pub fn take_newest_camera(&mut self) -> Option<C> {
+        self.cameras.pop_back()
+    }
 }
 
-/// The worker's inbox: at most one pending job (drop-oldest), plus control flags.
-pub struct Inbox<J, I> {
-    state: Mutex<InboxState<J, I>>,
+/// The worker's inbox: the newest camera frames (up to [`CAMERAS`], drop-oldest), at most one scan
+/// (drop-oldest: a scan displaced before the worker took it is dropped under pressure), plus
+/// control flags. Camera frames come apart from scans so the worker can run a frame's image stage
+/// while its scan is still being swept.
+pub struct Inbox<C, S, I> {
+    state: Mutex<InboxState<C, S, I>>,
     cv: Condvar,
 }
 
-struct InboxState<J, I> {
-    job: Option<J>,
+/// Camera frames the inbox holds: the worker takes them as they come into its pairer, which keeps
+/// one; with the one being processed and the one the main thread is receiving, the daemon borrows
+/// at most 4 camera samples, what the camera service allows a subscriber (`calib_ipc::services`).
+pub const CAMERAS: usize = 1;
+
+struct InboxState<C, S, I> {
+    cameras: VecDeque<C>,
+    scan: Option<S>,
     info: Option<I>,
     no_input: bool,
     stop: bool,
 }
 
 /// What the worker takes out.
-pub enum Work<J, I> {
+pub enum Work<C, S, I> {
     Info(I),
-    Job(J),
+    Camera(C),
+    Scan(S),
     NoInput,
     Stop,
     Idle,
 }
 
-impl<J, I> Default for Inbox<J, I> {
+impl<C, S, I> Default for Inbox<C, S, I> {
     fn default() -> Self {
         Inbox {
             state: Mutex::new(InboxState {
-                job: None,
+                cameras: VecDeque::with_capacity(CAMERAS + 1),
+                scan: None,
                 info: None,
                 no_input: false,
                 stop: false,
@@ -129,8 +155,8 @@ impl<J, I> Default for Inbox<J, I> {
     }
 }
 
-impl<J, I> Inbox<J, I> {
-    fn with<R>(&self, f: impl FnOnce(&mut InboxState<J, I>) -> R) -> R {
+impl<C, S, I> Inbox<C, S, I> {
+    fn with<R>(&self, f: impl FnOnce(&mut InboxState<C, S, I>) -> R) -> R {
         let mut g = match self.state.lock() {
             Ok(g) => g,
             // A panicked worker leaves the data consistent (plain fields); keep going.
@@ -142,9 +168,24 @@ impl<J, I> Inbox<J, I> {
         r
     }
 
-    /// Queue a job; returns the job it displaced (dropped under pressure).
-    pub fn put(&self, job: J) -> Option<J> {
-        self.with(|s| s.job.replace(job))
+    /// Queue a camera frame; the oldest queued one gives way when `CAMERAS` are waiting.
+    pub fn put_camera(&self, c: C) {
+        self.with(|s| {
+            if s.cameras.len() == CAMERAS {
+                s.cameras.pop_front();
+            }
+            s.cameras.push_back(c);
+        })
+    }
+
+    /// Queue a scan; returns the scan it displaced (dropped under pressure).
+    pub fn put_scan(&self, scan: S) -> Option<S> {
+        self.with(|s| s.scan.replace(scan))
+    }
+
+    /// Whether a scan is waiting (the worker then pairs it before preparing an image ahead).
+    pub fn has_scan(&self) -> bool {
+        self.with(|s| s.scan.is_some())
     }
 
     pub fn put_info(&self, info: I) {
@@ -159,14 +200,15 @@ impl<J, I> Inbox<J, I> {
         self.with(|s| s.stop = true);
     }
 
-    /// Wait up to `timeout` for work; camera info first, then stop, then the job.
-    pub fn take(&self, timeout: Duration) -> Work<J, I> {
+    /// Wait up to `timeout` for work; camera info first, then stop, a scan, the oldest camera frame.
+    pub fn take(&self, timeout: Duration) -> Work<C, S, I> {
         let g = match self.state.lock() {
             Ok(g) => g,
             Err(p) => p.into_inner(),
         };
-        let ready =
-            |s: &mut InboxState<J, I>| s.stop || s.info.is_some() || s.job.is_some() || s.no_input;
+        let ready = |s: &mut InboxState<C, S, I>| {
+            s.stop || s.info.is_some() || s.scan.is_some() || !s.cameras.is_empty() || s.no_input
+        };
         let (mut g, _) = match self.cv.wait_timeout_while(g, timeout, |s| !ready(s)) {
             Ok(r) => r,
             Err(p) => p.into_inner(),
@@ -177,8 +219,11 @@ impl<J, I> Inbox<J, I> {
         if g.stop {
             return Work::Stop;
         }
-        if let Some(j) = g.job.take() {
-            return Work::Job(j);
+        if let Some(s) = g.scan.take() {
+            return Work::Scan(s);
+        }
+        if let Some(c) = g.cameras.pop_front() {
+            return Work::Camera(c);
         }
         if std::mem::take(&mut g.no_input) {
             return Work::NoInput;
@@ -224,11 +269,34 @@ mod tests {
     }
 
     #[test]
+    fn a_scan_given_up_is_counted_and_pairs_with_nothing_later() {
+        let mut p: Pairer<T, T> = Pairer::new(50 * MS, 1);
+        // A scan whose camera frame never came, then a frame that pairs.
+        assert!(matches!(p.push_scan(T(100 * MS)), Paired::Pending));
+        assert!(matches!(p.push_camera(T(300 * MS)), Paired::Pending));
+        assert!(matches!(p.push_scan(T(300 * MS)), Paired::Pair(..)));
+        assert_eq!(p.pending_scan(), Some(&T(100 * MS)));
+        p.clear_scan();
+        assert_eq!((p.pending_scan(), p.unpaired_scans), (None, 1));
+        // A replay's next loop brings a camera frame of the first scan's stamp: nothing to pair.
+        assert!(matches!(p.push_camera(T(100 * MS)), Paired::Pending));
+        assert_eq!(p.take_newest_camera(), Some(T(100 * MS)));
+        assert_eq!(p.newest_camera(), None);
+    }
+
+    #[test]
     fn inbox_drops_oldest() {
-        let inbox: Inbox<u32, ()> = Inbox::default();
-        assert_eq!(inbox.put(1), None);
-        assert_eq!(inbox.put(2), Some(1));
-        assert!(matches!(inbox.take(Duration::ZERO), Work::Job(2)));
+        let inbox: Inbox<u32, u32, ()> = Inbox::default();
+        assert_eq!(inbox.put_scan(1), None);
+        assert_eq!(inbox.put_scan(2), Some(1));
+        assert!(inbox.has_scan());
+        for c in [10, 11] {
+            inbox.put_camera(c);
+        }
+        // The scan first; then the newest camera, the older given way.
+        assert!(matches!(inbox.take(Duration::ZERO), Work::Scan(2)));
+        assert!(!inbox.has_scan());
+        assert!(matches!(inbox.take(Duration::ZERO), Work::Camera(11)));
         assert!(matches!(inbox.take(Duration::from_millis(1)), Work::Idle));
         inbox.signal_no_input();
         assert!(matches!(inbox.take(Duration::ZERO), Work::NoInput));

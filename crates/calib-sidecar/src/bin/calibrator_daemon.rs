@@ -1,10 +1,14 @@
 //! `calibrator-daemon`: consumes camera frames and LiDAR scans from shared memory, runs the line-based
 //! calibration on a worker, and publishes the extrinsic on the extrinsics channel.
 //!
-//! Threads: the main thread waits on a WaitSet (sensor events, a timer), validates headers and pairs
-//! frames by stamp; one worker thread owns the estimator (whose stages use the rayon pool) and the
-//! extrinsics publisher. Between them is a one-job inbox: a newer pair displaces a queued one
-//! (drop-oldest, counted). Samples move to the worker as they are; their payloads are never copied.
+//! Threads: the main thread waits on a WaitSet (sensor events, a timer) and validates headers; one
+//! worker thread pairs frames by stamp and owns the estimator (whose stages use the rayon pool) and
+//! the extrinsics publisher. Between them is an inbox of the newest camera frames and one scan: a
+//! newer scan displaces a queued one (drop-oldest, counted). A camera frame that arrives before its
+//! scan (a camera fires as the sweep passes it; the scan is published when the sweep ends) has its
+//! line segments found at once, the longest part of the image stage, so what waits for the scan is
+//! the LiDAR stage, the maps beside it, and the search. Samples move to the worker as they are;
+//! their payloads are never copied.
 //!
 //! The daemon joins the frame streams only once the worker has built its estimator for the camera
 //! info (a few hundred ms, seconds on a VM touching fresh memory): a producer that waits for
@@ -18,7 +22,7 @@ use std::time::Duration;
 use anyhow::{Context, Result, bail};
 use calib_core::geometry::{Intrinsics, pose_from_row_major, pose_to_row_major};
 use calib_core::{CalibrationState, Estimator, EstimatorConfig, ImageView, PixelFormat, Pose};
-use calib_core::{ScanView, UpdateError};
+use calib_core::{ImageStats, Prepared, ScanView, UpdateError};
 use calib_ipc::extrinsics::{ExtrinsicsPublisher, frame_name};
 use calib_ipc::sensors::{CameraSample, FrameSubscribers, ScanSample, SensorListeners, drain};
 use calib_ipc::services::Opener;
@@ -77,11 +81,6 @@ fn main() {
             std::process::exit(1);
         }
     }
-}
-
-struct Job {
-    camera: CameraSample,
-    scan: ScanSample,
 }
 
 struct Cam(CameraSample);
@@ -162,7 +161,7 @@ fn run(args: Args) -> Result<()> {
         "calibrator-daemon up; waiting for camera info and frames"
     );
 
-    let inbox: Arc<Inbox<Job, CameraInfo>> = Arc::new(Inbox::default());
+    let inbox: Arc<Inbox<Cam, Scan, CameraInfo>> = Arc::new(Inbox::default());
     let estimator_ready = Arc::new(AtomicBool::new(false));
     let counters = Arc::new(Mutex::new(Counters {
         accepted_updates: 0,
@@ -252,7 +251,7 @@ fn main_loop(
     node: &Node<calib_ipc::Ipc>,
     sensors: &SensorListeners,
     estimator_ready: &AtomicBool,
-    inbox: &Inbox<Job, CameraInfo>,
+    inbox: &Inbox<Cam, Scan, CameraInfo>,
     counters: &Mutex<Counters>,
     dcfg: &DaemonConfig,
 ) -> Result<()> {
@@ -274,8 +273,6 @@ fn main_loop(
         .attach_interval(Duration::from_millis(200))
         .map_err(|e| anyhow::anyhow!("attaching the timer: {e:?}"))?;
 
-    let tol_ns = (dcfg.pair_tolerance_ms * 1e6) as u64;
-    let mut pairer: Pairer<Cam, Scan> = Pairer::new(tol_ns, 2);
     let mut info: Option<CameraInfo> = None;
     let mut cam_seq = SeqTrack::default();
     let mut scan_seq = SeqTrack::default();
@@ -388,9 +385,7 @@ fn main_loop(
                         bump(counters, |c| c.rejected += 1);
                         continue;
                     }
-                    if let Paired::Pair(Cam(camera), Scan(scan)) = pairer.push_camera(Cam(s)) {
-                        queue(inbox, counters, Job { camera, scan });
-                    }
+                    inbox.put_camera(Cam(s));
                 }
                 Ok(None) => break,
                 Err(e) => {
@@ -424,10 +419,9 @@ fn main_loop(
                         SeqVerdict::Backwards => {
                             tracing::warn!(
                                 seq = h.sequence,
-                                "LiDAR sequence went backwards (producer restarted?); a pending scan is dropped"
+                                "LiDAR sequence went backwards (producer restarted?)"
                             );
                             bump(counters, |c| c.sequence_resets += 1);
-                            pairer.clear_scan();
                         }
                         SeqVerdict::Next { lost } => {
                             bump(counters, |c| c.lost_in_transport += lost)
@@ -438,8 +432,12 @@ fn main_loop(
                         bump(counters, |c| c.rejected += 1);
                         continue;
                     }
-                    if let Paired::Pair(Cam(camera), Scan(scan)) = pairer.push_scan(Scan(s)) {
-                        queue(inbox, counters, Job { camera, scan });
+                    if let Some(Scan(old)) = inbox.put_scan(Scan(s)) {
+                        tracing::warn!(
+                            dropped_seq = old.user_header().sequence,
+                            "worker busy: dropped the older queued scan"
+                        );
+                        bump(counters, |c| c.dropped_under_pressure += 1);
                     }
                 }
                 Ok(None) => break,
@@ -449,7 +447,6 @@ fn main_loop(
                 }
             }
         }
-        bump(counters, |c| c.unpaired_scans = pairer.unpaired_scans);
         if id.has_event_from(&tick)
             && !no_input_signalled
             && now_ns().saturating_sub(last_input_ns) > timeout_ns
@@ -467,16 +464,6 @@ fn main_loop(
         .wait_and_process(cb)
         .map_err(|e| anyhow::anyhow!("WaitSet failed: {e:?}"))?;
     subscribe_failed.map_or(Ok(()), Err)
-}
-
-fn queue(inbox: &Inbox<Job, CameraInfo>, counters: &Mutex<Counters>, job: Job) {
-    if let Some(old) = inbox.put(job) {
-        tracing::warn!(
-            dropped_seq = old.scan.user_header().sequence,
-            "worker busy: dropped the older queued frame"
-        );
-        bump(counters, |c| c.dropped_under_pressure += 1);
-    }
 }
 
 struct WorkerCtx {
@@ -563,25 +550,184 @@ fn intrinsics(i: &CameraInfo) -> Intrinsics {
     }
 }
 
+/// Camera frames waiting for their scans: one, so that with the inbox's, the one being processed
+/// and the one being received the daemon stays within the 4 samples a camera subscriber may borrow
+/// (past that, frames are lost in transport). The newest is the one a scan pairs with anyway: a
+/// scan comes within a frame period of its image.
+const PAIRER_CAMERAS: usize = 1;
+
+/// Line segments are found ahead of the scan only when scans have been coming at least this long
+/// after their camera frames. With the scan right behind its image the two feature stages side by
+/// side ([`Estimator::prepare`]) were as fast or faster: KITTI replay, scans published with their
+/// images, update p50 67.5 ms finding lines ahead against 62.0 and 65.8 ms without.
+const AHEAD_MIN_LEAD_NS: u64 = 10_000_000;
+
+/// How long the image stage waits for its scan before it is set aside (the scan then finds it
+/// done): a frame period at 10 Hz.
+const SCAN_WAIT: Duration = Duration::from_millis(100);
+
+/// A camera frame whose image stage already ran into the estimator's next slot.
+struct Ahead {
+    camera: (u64, u64),
+    stats: ImageStats,
+    /// The count of image stages run when it ran: a later one overwrote the slot.
+    at: u64,
+}
+
+fn camera_key(c: &CameraSample) -> (u64, u64) {
+    let h = c.user_header();
+    (h.sequence, h.capture_stamp_ns)
+}
+
+fn image_view(camera: &CameraSample) -> ImageView<'_> {
+    let ch = camera.user_header();
+    ImageView {
+        width: ch.width,
+        height: ch.height,
+        stride: ch.stride as usize,
+        format: if ch.pixel_format == PIXEL_GRAY8 {
+            PixelFormat::Gray8
+        } else {
+            PixelFormat::Rgb8
+        },
+        data: camera.payload(),
+    }
+}
+
+fn scan_view(scan: &ScanSample) -> ScanView<'_> {
+    ScanView {
+        points: scan.payload(),
+    }
+}
+
+fn scan_stamp_s(scan: &ScanSample) -> f64 {
+    scan.user_header().capture_stamp_ns as f64 * 1e-9
+}
+
+fn paired(p: Paired<Cam, Scan>) -> Option<(CameraSample, ScanSample)> {
+    match p {
+        Paired::Pair(Cam(c), Scan(s)) => Some((c, s)),
+        Paired::Pending => None,
+    }
+}
+
+type WorkItem = Work<Cam, Scan, CameraInfo>;
+
+/// What [`lines_ahead`] got done before its scan came (or did not).
+enum AheadOutcome {
+    /// The scan came after the line segments were found: the maps and the LiDAR stage are left,
+    /// to run side by side ([`Estimator::prepare_detected`]).
+    Detected(Result<(), UpdateError>, ScanSample, u64),
+    /// The scan came while they were still being found: the LiDAR stage ran beside them, then the
+    /// maps.
+    Prepared(Result<Prepared, UpdateError>, ScanSample, u64),
+    /// No scan for it came in time.
+    NoScan(Result<(), UpdateError>),
+}
+
+/// A camera frame that came before its scan: its line segments (LSD, most of the image stage) are
+/// found on a thread of its own while this one waits for the scan. The maps are made once the scan
+/// is there, just before the search that reads them (see [`ImageFeatures::render`]). Anything
+/// else that arrives meanwhile ends the wait and is handed back in `deferred`; so does no scan
+/// within [`SCAN_WAIT`] (nothing then).
+///
+/// [`ImageFeatures::render`]: calib_core::image_features::ImageFeatures::render
+fn lines_ahead(
+    e: &mut Estimator,
+    camera: &CameraSample,
+    inbox: &Inbox<Cam, Scan, CameraInfo>,
+    tol_ns: u64,
+    deferred: &mut Option<WorkItem>,
+) -> AheadOutcome {
+    let (image, mut lidar) = e.stages();
+    let stamp = camera.user_header().capture_stamp_ns;
+    // The view, not the sample, crosses to the thread: a sample is not `Sync`, its pixels are.
+    let view = image_view(camera);
+    std::thread::scope(|sc| {
+        let h = sc.spawn(move || {
+            let _span = tracing::debug_span!("lines ahead").entered();
+            let mut image = image;
+            let r = image.detect(&view);
+            (image, r)
+        });
+        let join = |h: std::thread::ScopedJoinHandle<'_, _>| {
+            h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))
+        };
+        let scan = match inbox.take(SCAN_WAIT) {
+            Work::Scan(Scan(s)) if s.user_header().capture_stamp_ns.abs_diff(stamp) <= tol_ns => s,
+            Work::Idle => return AheadOutcome::NoScan(join(h).1),
+            other => {
+                *deferred = Some(other);
+                return AheadOutcome::NoScan(join(h).1);
+            }
+        };
+        let t_start = now_ns();
+        if h.is_finished() {
+            return AheadOutcome::Detected(join(h).1, scan, t_start);
+        }
+        // A scan right behind its image: its LiDAR stage beside the rest of the detection. (Should
+        // the image then be refused, the local map keeps the scan, as the next frame's would.)
+        let lidar = {
+            let _span = tracing::debug_span!("lidar", seq = scan.user_header().sequence).entered();
+            lidar.run(&scan_view(&scan), scan_stamp_s(&scan))
+        };
+        let (mut image, detected) = join(h);
+        let prepared = detected.and_then(|()| {
+            let (lidar, local_map) = lidar?;
+            Ok(Prepared {
+                image: image.render()?,
+                lidar,
+                local_map,
+            })
+        });
+        AheadOutcome::Prepared(prepared, scan, t_start)
+    })
+}
+
 fn worker_loop(
     ctx: WorkerCtx,
-    inbox: &Inbox<Job, CameraInfo>,
+    inbox: &Inbox<Cam, Scan, CameraInfo>,
     counters: &Mutex<Counters>,
 ) -> Latency {
     let mut latency = Latency::new();
     let mut est: Option<Estimator> = None;
+    let tol_ns = (ctx.dcfg.pair_tolerance_ms * 1e6) as u64;
+    let mut pairer: Pairer<Cam, Scan> = Pairer::new(tol_ns, PAIRER_CAMERAS);
+    let mut ahead: Option<Ahead> = None;
+    let mut image_stages = 0u64;
+    let mut deferred: Option<WorkItem> = None;
+    // How long after its camera frame the last processed scan was published.
+    let mut lead_ns = 0u64;
     let mut out = Outgoing::new(&ctx, &ctx.initial);
     let mut accepted = ctx.accepted_before;
     let mut window: std::collections::VecDeque<u64> = std::collections::VecDeque::new();
     // Late joiners get the starting extrinsic before any frame arrives.
     out.publish(&ctx.publisher, counters);
     loop {
-        match inbox.take(Duration::from_millis(200)) {
-            Work::Stop => break,
-            Work::Idle => ctx.publisher.serve_late_joiners(),
+        let work = match deferred.take() {
+            Some(w) => w,
+            None => inbox.take(Duration::from_millis(200)),
+        };
+        let pair = match work {
+            Work::Stop => {
+                pairer.clear_scan();
+                bump(counters, |c| c.unpaired_scans = pairer.unpaired_scans);
+                break;
+            }
+            Work::Idle => {
+                ctx.publisher.serve_late_joiners();
+                None
+            }
             Work::NoInput => {
                 out.msg.state = state::NO_INPUT;
                 out.publish(&ctx.publisher, counters);
+                None
+            }
+            Work::Camera(c) => paired(pairer.push_camera(c)),
+            Work::Scan(s) => {
+                let p = paired(pairer.push_scan(s));
+                bump(counters, |c| c.unpaired_scans = pairer.unpaired_scans);
+                p
             }
             Work::Info(i) => {
                 let current = est.as_ref().map_or(ctx.initial, |e| e.extrinsic());
@@ -597,115 +743,176 @@ fn worker_loop(
                 ctx.estimator_ready.store(true, Ordering::Release);
                 est = Some(e);
                 window.clear();
+                ahead = None;
+                None
             }
-            Work::Job(job) => {
-                let Some(e) = est.as_mut() else {
+        };
+        let Some(e) = est.as_mut() else {
+            continue;
+        };
+        let (camera, scan_sample, t_start, prepared) = match pair {
+            Some((camera, scan)) => {
+                let t_start = now_ns();
+                let early = ahead
+                    .take()
+                    .filter(|a| a.camera == camera_key(&camera) && a.at == image_stages);
+                image_stages += 1;
+                let _span =
+                    tracing::debug_span!("features", seq = scan.user_header().sequence).entered();
+                let prepared = match early {
+                    Some(a) => e.prepare_lidar(&scan_view(&scan), scan_stamp_s(&scan)).map(
+                        |(lidar, local_map)| {
+                            bump(counters, |c| c.images_prepared_ahead += 1);
+                            Prepared {
+                                image: a.stats,
+                                lidar,
+                                local_map,
+                            }
+                        },
+                    ),
+                    None => e.prepare(&image_view(&camera), &scan_view(&scan), scan_stamp_s(&scan)),
+                };
+                (camera, scan, t_start, prepared)
+            }
+            None => {
+                // A camera frame with no scan yet: its line segments now, once, when scans have been
+                // coming late enough to make it pay (and not when a scan is already waiting: it
+                // pairs first).
+                let fresh = pairer.newest_camera().is_some_and(|Cam(c)| {
+                    ahead
+                        .as_ref()
+                        .is_none_or(|a| a.camera != camera_key(c) || a.at != image_stages)
+                });
+                if !fresh || lead_ns < AHEAD_MIN_LEAD_NS || inbox.has_scan() {
+                    continue;
+                }
+                let Some(Cam(camera)) = pairer.take_newest_camera() else {
                     continue;
                 };
-                let t_start = now_ns();
-                let ch = *job.camera.user_header();
-                let sh = *job.scan.user_header();
-                let format = if ch.pixel_format == PIXEL_GRAY8 {
-                    PixelFormat::Gray8
-                } else {
-                    PixelFormat::Rgb8
-                };
-                let view = ImageView {
-                    width: ch.width,
-                    height: ch.height,
-                    stride: ch.stride as usize,
-                    format,
-                    data: job.camera.payload(),
-                };
-                let scan = ScanView {
-                    points: job.scan.payload(),
-                };
-                let stamp_s = sh.capture_stamp_ns as f64 * 1e-9;
-                let prepared = {
-                    let _span = tracing::debug_span!("features", seq = sh.sequence).entered();
-                    e.prepare(&view, &scan, stamp_s)
-                };
-                let prepared = match prepared {
-                    Ok(p) => p,
-                    Err(err) => {
-                        let what = match &err {
-                            UpdateError::Image(_) => "camera frame",
-                            UpdateError::Scan(_) => "LiDAR scan",
-                        };
-                        tracing::warn!(seq = sh.sequence, "{what} refused by the estimator: {err}");
-                        bump(counters, |c| c.rejected += 1);
+                let t0 = now_ns();
+                let outcome = lines_ahead(e, &camera, inbox, tol_ns, &mut deferred);
+                image_stages += 1;
+                let (scan, t_start, prepared) = match outcome {
+                    AheadOutcome::Detected(detected, scan, t_start) => {
+                        let _span =
+                            tracing::debug_span!("features", seq = scan.user_header().sequence)
+                                .entered();
+                        let prepared = detected.and_then(|()| {
+                            e.prepare_detected(&scan_view(&scan), scan_stamp_s(&scan))
+                        });
+                        (scan, t_start, prepared)
+                    }
+                    AheadOutcome::Prepared(prepared, scan, t_start) => (scan, t_start, prepared),
+                    AheadOutcome::NoScan(detected) => {
+                        // Its scan is late: the image stage is finished now and waits with the
+                        // frame. A refused image is reported when its scan comes.
+                        ahead = detected
+                            .and_then(|()| e.stages().0.render())
+                            .ok()
+                            .map(|stats| Ahead {
+                                camera: camera_key(&camera),
+                                stats,
+                                at: image_stages,
+                            });
+                        pairer.push_camera(Cam(camera));
                         continue;
                     }
                 };
-                let t_feat = now_ns();
-                let rep = {
-                    let _span = tracing::debug_span!("search", seq = sh.sequence).entered();
-                    e.search(sh.sequence, prepared)
+                // Camera frame taken → its scan taken.
+                latency.record_lines_ahead(t_start.saturating_sub(t0) / 1000);
+                bump(counters, |c| c.images_prepared_ahead += 1);
+                (camera, scan, t_start, prepared)
+            }
+        };
+        let ch = *camera.user_header();
+        let sh = *scan_sample.user_header();
+        lead_ns = sh.publish_stamp_ns.saturating_sub(ch.publish_stamp_ns);
+        if pairer
+            .pending_scan()
+            .is_some_and(|Scan(p)| p.user_header().sequence < sh.sequence)
+        {
+            pairer.clear_scan();
+            bump(counters, |c| c.unpaired_scans = pairer.unpaired_scans);
+        }
+        let prepared = match prepared {
+            Ok(p) => p,
+            Err(err) => {
+                let what = match &err {
+                    UpdateError::Image(_) => "camera frame",
+                    UpdateError::Scan(_) => "LiDAR scan",
                 };
-                let t_search = now_ns();
-                if rep.state != CalibrationState::Featureless {
-                    window.push_back(sh.sequence);
-                    while window.len() > rep.window_len.max(1) {
-                        window.pop_front();
-                    }
-                }
-                if rep.update.is_some() {
-                    accepted += 1;
-                }
-                let m = &mut out.msg;
-                set_pose(m, &rep.extrinsic);
-                for r in 0..6 {
-                    for c in 0..6 {
-                        m.covariance[r * 6 + c] = rep.covariance[(r, c)];
-                    }
-                }
-                m.confidence = rep.confidence;
-                m.state = state_code(rep.state);
-                m.camera_sequence = ch.sequence;
-                m.lidar_sequence = sh.sequence;
-                m.window_first_lidar_sequence = window.front().copied().unwrap_or(sh.sequence);
-                m.source_publish_stamp_ns = sh.publish_stamp_ns;
-                m.accepted_updates = accepted;
-                {
-                    let _span = tracing::debug_span!("publish", seq = sh.sequence).entered();
-                    out.publish(&ctx.publisher, counters);
-                }
-                let t_pub = now_ns();
-                // Release the shared-memory samples before the (slow) state write.
-                drop(job);
-                let us = |a: u64, b: u64| b.saturating_sub(a) / 1000;
-                latency.record(&StageTimes {
-                    wait_us: us(sh.publish_stamp_ns, t_start),
-                    features_us: us(t_start, t_feat),
-                    search_us: us(t_feat, t_search),
-                    publish_us: us(t_search, t_pub),
-                    total_us: us(sh.publish_stamp_ns, t_pub),
-                });
-                bump(counters, |c| {
-                    c.frames_processed += 1;
-                    c.accepted_updates = accepted - ctx.accepted_before;
-                });
-                tracing::info!(
-                    seq = sh.sequence,
-                    state = rep.state.name(),
-                    confidence = format!("{:.2}", rep.confidence),
-                    update = rep.update.map_or("none", |u| u.name()),
-                    update_ms = format!("{:.1}", us(sh.publish_stamp_ns, t_pub) as f64 / 1e3),
-                    "frame"
-                );
-                if rep.update.is_some() {
-                    let s = PersistedState {
-                        t_cam_lidar: pose_to_row_major(&rep.extrinsic),
-                        confidence: rep.confidence,
-                        lidar_sequence: sh.sequence,
-                        accepted_updates: accepted,
-                        prefix: ctx.prefix.clone(),
-                    };
-                    if let Err(err) = write_state(&ctx.state_path, &s) {
-                        tracing::warn!("persisting the accepted extrinsic failed: {err}");
-                        bump(counters, |c| c.state_write_failures += 1);
-                    }
-                }
+                tracing::warn!(seq = sh.sequence, "{what} refused by the estimator: {err}");
+                bump(counters, |c| c.rejected += 1);
+                continue;
+            }
+        };
+        let t_feat = now_ns();
+        let rep = {
+            let _span = tracing::debug_span!("search", seq = sh.sequence).entered();
+            e.search(sh.sequence, prepared)
+        };
+        let t_search = now_ns();
+        if rep.state != CalibrationState::Featureless {
+            window.push_back(sh.sequence);
+            while window.len() > rep.window_len.max(1) {
+                window.pop_front();
+            }
+        }
+        if rep.update.is_some() {
+            accepted += 1;
+        }
+        let m = &mut out.msg;
+        set_pose(m, &rep.extrinsic);
+        for r in 0..6 {
+            for c in 0..6 {
+                m.covariance[r * 6 + c] = rep.covariance[(r, c)];
+            }
+        }
+        m.confidence = rep.confidence;
+        m.state = state_code(rep.state);
+        m.camera_sequence = ch.sequence;
+        m.lidar_sequence = sh.sequence;
+        m.window_first_lidar_sequence = window.front().copied().unwrap_or(sh.sequence);
+        m.source_publish_stamp_ns = sh.publish_stamp_ns;
+        m.accepted_updates = accepted;
+        {
+            let _span = tracing::debug_span!("publish", seq = sh.sequence).entered();
+            out.publish(&ctx.publisher, counters);
+        }
+        let t_pub = now_ns();
+        // Release the shared-memory samples before the (slow) state write.
+        drop((camera, scan_sample));
+        let us = |a: u64, b: u64| b.saturating_sub(a) / 1000;
+        latency.record(&StageTimes {
+            wait_us: us(sh.publish_stamp_ns, t_start),
+            features_us: us(t_start, t_feat),
+            search_us: us(t_feat, t_search),
+            publish_us: us(t_search, t_pub),
+            total_us: us(sh.publish_stamp_ns, t_pub),
+        });
+        bump(counters, |c| {
+            c.frames_processed += 1;
+            c.accepted_updates = accepted - ctx.accepted_before;
+        });
+        tracing::info!(
+            seq = sh.sequence,
+            state = rep.state.name(),
+            confidence = format!("{:.2}", rep.confidence),
+            update = rep.update.map_or("none", |u| u.name()),
+            update_ms = format!("{:.1}", us(sh.publish_stamp_ns, t_pub) as f64 / 1e3),
+            "frame"
+        );
+        if rep.update.is_some() {
+            let s = PersistedState {
+                t_cam_lidar: pose_to_row_major(&rep.extrinsic),
+                confidence: rep.confidence,
+                lidar_sequence: sh.sequence,
+                accepted_updates: accepted,
+                prefix: ctx.prefix.clone(),
+            };
+            if let Err(err) = write_state(&ctx.state_path, &s) {
+                tracing::warn!("persisting the accepted extrinsic failed: {err}");
+                bump(counters, |c| c.state_write_failures += 1);
             }
         }
     }
