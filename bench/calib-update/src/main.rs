@@ -6,7 +6,11 @@
 //! Frames are decoded into memory first (decoding is the sensor driver's job, not the update's).
 //! Stages are timed one after another on one estimator (image features; LiDAR features with NDT and
 //! the local map; search with gating); `total` is a second estimator running [`Estimator::update`]
-//! as deployed, with both feature stages in parallel.
+//! with both feature stages in parallel, as the daemon does when a scan comes with its image; a
+//! third times what is left once the scan is there when the image came first and its line
+//! segments were found before (the maps beside the LiDAR stage, [`Estimator::prepare_detected`],
+//! then the search), as the daemon does when scans come after their images (a sweep ends after the
+//! camera fires).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -61,14 +65,20 @@ fn main() -> Result<()> {
         .collect();
 
     let new_hist = || Histogram::<u64>::new_with_bounds(1, 60_000_000, 3);
-    let (mut h_img, mut h_lidar, mut h_search, mut h_total) =
-        (new_hist()?, new_hist()?, new_hist()?, new_hist()?);
+    let (mut h_img, mut h_lidar, mut h_search, mut h_total, mut h_after) = (
+        new_hist()?,
+        new_hist()?,
+        new_hist()?,
+        new_hist()?,
+        new_hist()?,
+    );
     let mut cfg = source.estimator_config();
     for kv in &args.set {
         cfg.set_pair(kv).context("--set")?;
     }
     let mut staged = Estimator::new(cfg.clone(), source.intrinsics(), t_calib);
-    let mut deployed = Estimator::new(cfg, source.intrinsics(), t_calib);
+    let mut deployed = Estimator::new(cfg.clone(), source.intrinsics(), t_calib);
+    let mut ahead = Estimator::new(cfg, source.intrinsics(), t_calib);
     let us = |t: Instant| t.elapsed().as_micros() as u64;
     for f in 0..total_frames {
         let frame = &frames[f % frames.len()];
@@ -92,6 +102,11 @@ fn main() -> Result<()> {
         let t = Instant::now();
         deployed.update(&frame.image.view(), &scan, frame.stamp_s, f as u64)?;
         h_total.record(us(t))?;
+        ahead.stages().0.detect(&frame.image.view())?;
+        let t = Instant::now();
+        let prepared = ahead.prepare_detected(&scan, frame.stamp_s)?;
+        let _ = ahead.search(f as u64, prepared);
+        h_after.record(us(t))?;
     }
     println!(
         "per-frame update on {} ({} frames, {} loops), {} threads",
@@ -109,6 +124,7 @@ fn main() -> Result<()> {
         ("LiDAR features + NDT local map", &h_lidar),
         ("search + gate + confidence", &h_search),
         ("total update (stages in parallel)", &h_total),
+        ("after the scan, lines found ahead", &h_after),
     ] {
         let q = |p: f64| h.value_at_quantile(p) as f64 / 1000.0;
         println!(
@@ -122,7 +138,7 @@ fn main() -> Result<()> {
     }
     let q = |h: &Histogram<u64>, p: f64| h.value_at_quantile(p) as f64 / 1000.0;
     println!(
-        "{{\"frames\": {total_frames}, \"image_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}, \"lidar_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}, \"search_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}, \"total_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}, \"max\": {:.2}}}}}",
+        "{{\"frames\": {total_frames}, \"image_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}, \"lidar_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}, \"search_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}, \"total_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}, \"max\": {:.2}}}, \"after_scan_lines_ahead_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}}}",
         q(&h_img, 0.5),
         q(&h_img, 0.99),
         q(&h_lidar, 0.5),
@@ -131,7 +147,9 @@ fn main() -> Result<()> {
         q(&h_search, 0.99),
         q(&h_total, 0.5),
         q(&h_total, 0.99),
-        h_total.max() as f64 / 1000.0
+        h_total.max() as f64 / 1000.0,
+        q(&h_after, 0.5),
+        q(&h_after, 0.99)
     );
     Ok(())
 }
