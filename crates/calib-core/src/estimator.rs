@@ -612,7 +612,12 @@ impl LidarStage<'_> {
         stamp_s: f64,
     ) -> Result<(LidarStats, LocalMapStatus), UpdateError> {
         LidarFeatures::validate(scan).map_err(UpdateError::Scan)?;
-        Ok(self.local.ingest(scan, stamp_s, &self.k, &self.extrinsic))
+        Ok(self.ingest(scan, stamp_s))
+    }
+
+    /// [`LidarStage::run`] on a scan already validated.
+    fn ingest(&mut self, scan: &ScanView<'_>, stamp_s: f64) -> (LidarStats, LocalMapStatus) {
+        self.local.ingest(scan, stamp_s, &self.k, &self.extrinsic)
     }
 }
 
@@ -858,8 +863,8 @@ impl Estimator {
         LidarFeatures::validate(scan).map_err(UpdateError::Scan)?;
         self.image.check(image).map_err(UpdateError::Image)?;
         let (mut img, mut lidar) = self.stages();
-        let (image, lidar) = rayon::join(|| img.run(image), || lidar.run(scan, stamp_s));
-        let (lidar, local_map) = lidar?;
+        let (image, (lidar, local_map)) =
+            rayon::join(|| img.run(image), || lidar.ingest(scan, stamp_s));
         Ok(Prepared {
             image: image?,
             lidar,
@@ -879,8 +884,8 @@ impl Estimator {
             return Err(UpdateError::Image(ImageError::NotDetected));
         }
         let (mut img, mut lidar) = self.stages();
-        let (image, lidar) = rayon::join(|| img.render(), || lidar.run(scan, stamp_s));
-        let (lidar, local_map) = lidar?;
+        let (image, (lidar, local_map)) =
+            rayon::join(|| img.render(), || lidar.ingest(scan, stamp_s));
         Ok(Prepared {
             image: image?,
             lidar,

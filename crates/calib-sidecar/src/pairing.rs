@@ -1,4 +1,4 @@
-//! Pairing camera frames with LiDAR scans by capture stamp, and the one-job inbox of the worker.
+//! Pairing camera frames with LiDAR scans by capture stamp, and the inbox of the worker.
 
 use std::collections::VecDeque;
 use std::sync::{Condvar, Mutex};
@@ -24,7 +24,7 @@ pub struct Pairer<C, S> {
     scan: Option<S>,
     tol_ns: u64,
     max_cameras: usize,
-    /// Scans given up on: replaced by a newer scan before a camera frame matched.
+    /// Scans given up on: replaced by a newer scan before a camera frame matched, or left waiting.
     pub unpaired_scans: u64,
 }
 
@@ -41,6 +41,12 @@ impl<C: Stamped, S: Stamped> Pairer<C, S> {
 
     fn close(&self, a: u64, b: u64) -> bool {
         a.abs_diff(b) <= self.tol_ns
+    }
+
+    /// Whether `c` and `s` were taken within the pairing tolerance (for a camera frame taken out
+    /// of the pairer to be worked on).
+    pub fn matches(&self, c: &C, s: &S) -> bool {
+        self.close(c.stamp_ns(), s.stamp_ns())
     }
 
     pub fn push_camera(&mut self, c: C) -> Paired<C, S> {
@@ -108,22 +114,19 @@ impl<C: Stamped, S: Stamped> Pairer<C, S> {
     }
 }
 
-/// The worker's inbox: the newest camera frames (up to [`CAMERAS`], drop-oldest), at most one scan
-/// (drop-oldest: a scan displaced before the worker took it is dropped under pressure), plus
-/// control flags. Camera frames come apart from scans so the worker can run a frame's image stage
-/// while its scan is still being swept.
+/// The worker's inbox: the newest camera frame and the newest scan (each drop-oldest: a scan
+/// displaced before the worker took it is dropped under pressure), plus control flags. Camera
+/// frames come apart from scans so the worker can start on a frame's image while its scan is still
+/// being swept. One camera frame: the worker takes them as they come into its pairer, which keeps
+/// one; with the one being processed and the one the main thread is receiving, the daemon borrows
+/// at most 4 camera samples, what the camera service allows a subscriber (`calib_ipc::services`).
 pub struct Inbox<C, S, I> {
     state: Mutex<InboxState<C, S, I>>,
     cv: Condvar,
 }
 
-/// Camera frames the inbox holds: the worker takes them as they come into its pairer, which keeps
-/// one; with the one being processed and the one the main thread is receiving, the daemon borrows
-/// at most 4 camera samples, what the camera service allows a subscriber (`calib_ipc::services`).
-pub const CAMERAS: usize = 1;
-
 struct InboxState<C, S, I> {
-    cameras: VecDeque<C>,
+    camera: Option<C>,
     scan: Option<S>,
     info: Option<I>,
     no_input: bool,
@@ -144,7 +147,7 @@ impl<C, S, I> Default for Inbox<C, S, I> {
     fn default() -> Self {
         Inbox {
             state: Mutex::new(InboxState {
-                cameras: VecDeque::with_capacity(CAMERAS + 1),
+                camera: None,
                 scan: None,
                 info: None,
                 no_input: false,
@@ -168,14 +171,9 @@ impl<C, S, I> Inbox<C, S, I> {
         r
     }
 
-    /// Queue a camera frame; the oldest queued one gives way when `CAMERAS` are waiting.
+    /// Queue a camera frame; a queued one gives way.
     pub fn put_camera(&self, c: C) {
-        self.with(|s| {
-            if s.cameras.len() == CAMERAS {
-                s.cameras.pop_front();
-            }
-            s.cameras.push_back(c);
-        })
+        self.with(|s| s.camera = Some(c));
     }
 
     /// Queue a scan; returns the scan it displaced (dropped under pressure).
@@ -185,7 +183,10 @@ impl<C, S, I> Inbox<C, S, I> {
 
     /// Whether a scan is waiting (the worker then pairs it before preparing an image ahead).
     pub fn has_scan(&self) -> bool {
-        self.with(|s| s.scan.is_some())
+        match self.state.lock() {
+            Ok(g) => g.scan.is_some(),
+            Err(p) => p.into_inner().scan.is_some(),
+        }
     }
 
     pub fn put_info(&self, info: I) {
@@ -200,14 +201,14 @@ impl<C, S, I> Inbox<C, S, I> {
         self.with(|s| s.stop = true);
     }
 
-    /// Wait up to `timeout` for work; camera info first, then stop, a scan, the oldest camera frame.
+    /// Wait up to `timeout` for work; camera info first, then stop, a scan, a camera frame.
     pub fn take(&self, timeout: Duration) -> Work<C, S, I> {
         let g = match self.state.lock() {
             Ok(g) => g,
             Err(p) => p.into_inner(),
         };
         let ready = |s: &mut InboxState<C, S, I>| {
-            s.stop || s.info.is_some() || s.scan.is_some() || !s.cameras.is_empty() || s.no_input
+            s.stop || s.info.is_some() || s.scan.is_some() || s.camera.is_some() || s.no_input
         };
         let (mut g, _) = match self.cv.wait_timeout_while(g, timeout, |s| !ready(s)) {
             Ok(r) => r,
@@ -222,7 +223,7 @@ impl<C, S, I> Inbox<C, S, I> {
         if let Some(s) = g.scan.take() {
             return Work::Scan(s);
         }
-        if let Some(c) = g.cameras.pop_front() {
+        if let Some(c) = g.camera.take() {
             return Work::Camera(c);
         }
         if std::mem::take(&mut g.no_input) {
@@ -293,7 +294,7 @@ mod tests {
         for c in [10, 11] {
             inbox.put_camera(c);
         }
-        // The scan first; then the newest camera, the older given way.
+        // The scan first; then the newer camera, the older given way.
         assert!(matches!(inbox.take(Duration::ZERO), Work::Scan(2)));
         assert!(!inbox.has_scan());
         assert!(matches!(inbox.take(Duration::ZERO), Work::Camera(11)));

@@ -3,8 +3,8 @@
 //!
 //! Threads: the main thread waits on a WaitSet (sensor events, a timer) and validates headers; one
 //! worker thread pairs frames by stamp and owns the estimator (whose stages use the rayon pool) and
-//! the extrinsics publisher. Between them is an inbox of the newest camera frames and one scan: a
-//! newer scan displaces a queued one (drop-oldest, counted). A camera frame that arrives before its
+//! the extrinsics publisher. Between them is an inbox of the newest camera frame and scan: a newer
+//! scan displaces a queued one (drop-oldest, counted). A camera frame that arrives before its
 //! scan (a camera fires as the sweep passes it; the scan is published when the sweep ends) has its
 //! line segments found at once, the longest part of the image stage, so what waits for the scan is
 //! the LiDAR stage, the maps beside it, and the search. Samples move to the worker as they are;
@@ -566,12 +566,11 @@ const AHEAD_MIN_LEAD_NS: u64 = 10_000_000;
 /// done): a frame period at 10 Hz.
 const SCAN_WAIT: Duration = Duration::from_millis(100);
 
-/// A camera frame whose image stage already ran into the estimator's next slot.
+/// A camera frame whose image stage already ran into the estimator's next slot (cleared whenever
+/// another image stage runs: it overwrites the slot).
 struct Ahead {
     camera: (u64, u64),
     stats: ImageStats,
-    /// The count of image stages run when it ran: a later one overwrote the slot.
-    at: u64,
 }
 
 fn camera_key(c: &CameraSample) -> (u64, u64) {
@@ -634,15 +633,14 @@ enum AheadOutcome {
 /// [`ImageFeatures::render`]: calib_core::image_features::ImageFeatures::render
 fn lines_ahead(
     e: &mut Estimator,
-    camera: &CameraSample,
+    camera: &Cam,
     inbox: &Inbox<Cam, Scan, CameraInfo>,
-    tol_ns: u64,
+    pairer: &Pairer<Cam, Scan>,
     deferred: &mut Option<WorkItem>,
 ) -> AheadOutcome {
     let (image, mut lidar) = e.stages();
-    let stamp = camera.user_header().capture_stamp_ns;
     // The view, not the sample, crosses to the thread: a sample is not `Sync`, its pixels are.
-    let view = image_view(camera);
+    let view = image_view(&camera.0);
     std::thread::scope(|sc| {
         let h = sc.spawn(move || {
             let _span = tracing::debug_span!("lines ahead").entered();
@@ -654,7 +652,7 @@ fn lines_ahead(
             h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))
         };
         let scan = match inbox.take(SCAN_WAIT) {
-            Work::Scan(Scan(s)) if s.user_header().capture_stamp_ns.abs_diff(stamp) <= tol_ns => s,
+            Work::Scan(s) if pairer.matches(camera, &s) => s.0,
             Work::Idle => return AheadOutcome::NoScan(join(h).1),
             other => {
                 *deferred = Some(other);
@@ -694,7 +692,6 @@ fn worker_loop(
     let tol_ns = (ctx.dcfg.pair_tolerance_ms * 1e6) as u64;
     let mut pairer: Pairer<Cam, Scan> = Pairer::new(tol_ns, PAIRER_CAMERAS);
     let mut ahead: Option<Ahead> = None;
-    let mut image_stages = 0u64;
     let mut deferred: Option<WorkItem> = None;
     // How long after its camera frame the last processed scan was published.
     let mut lead_ns = 0u64;
@@ -753,10 +750,7 @@ fn worker_loop(
         let (camera, scan_sample, t_start, prepared) = match pair {
             Some((camera, scan)) => {
                 let t_start = now_ns();
-                let early = ahead
-                    .take()
-                    .filter(|a| a.camera == camera_key(&camera) && a.at == image_stages);
-                image_stages += 1;
+                let early = ahead.take().filter(|a| a.camera == camera_key(&camera));
                 let _span =
                     tracing::debug_span!("features", seq = scan.user_header().sequence).entered();
                 let prepared = match early {
@@ -778,20 +772,19 @@ fn worker_loop(
                 // A camera frame with no scan yet: its line segments now, once, when scans have been
                 // coming late enough to make it pay (and not when a scan is already waiting: it
                 // pairs first).
-                let fresh = pairer.newest_camera().is_some_and(|Cam(c)| {
-                    ahead
-                        .as_ref()
-                        .is_none_or(|a| a.camera != camera_key(c) || a.at != image_stages)
-                });
+                let fresh = pairer
+                    .newest_camera()
+                    .is_some_and(|Cam(c)| ahead.as_ref().is_none_or(|a| a.camera != camera_key(c)));
                 if !fresh || lead_ns < AHEAD_MIN_LEAD_NS || inbox.has_scan() {
                     continue;
                 }
-                let Some(Cam(camera)) = pairer.take_newest_camera() else {
+                let Some(cam) = pairer.take_newest_camera() else {
                     continue;
                 };
                 let t0 = now_ns();
-                let outcome = lines_ahead(e, &camera, inbox, tol_ns, &mut deferred);
-                image_stages += 1;
+                ahead = None;
+                let outcome = lines_ahead(e, &cam, inbox, &pairer, &mut deferred);
+                let Cam(camera) = cam;
                 let (scan, t_start, prepared) = match outcome {
                     AheadOutcome::Detected(detected, scan, t_start) => {
                         let _span =
@@ -812,7 +805,6 @@ fn worker_loop(
                             .map(|stats| Ahead {
                                 camera: camera_key(&camera),
                                 stats,
-                                at: image_stages,
                             });
                         pairer.push_camera(Cam(camera));
                         continue;
