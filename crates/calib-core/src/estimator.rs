@@ -721,17 +721,19 @@ impl Estimator {
             image: ImageFeatures::new(k.width, k.height, cfg.image.clone()),
             local: LocalMap {
                 lidar: LidarFeatures::new(cfg.lidar.clone(), cfg.max_scan_points),
-                ndt: Ndt::new(cfg.ndt.clone()),
+                odometry: Odometry {
+                    ndt: Ndt::new(cfg.ndt.clone()),
+                    odom: Pose::identity(),
+                    motion: Pose::identity(),
+                    last_stamp: None,
+                    max_gap_s: cfg.max_gap_s,
+                    predicted: None,
+                    jumped_last: false,
+                    jump_rad: cfg.odometry_jump_deg.to_radians(),
+                },
                 scans,
                 newest: 0,
-                odom: Pose::identity(),
-                motion: Pose::identity(),
-                last_stamp: None,
                 merged: LineCloud::with_capacity(per_scan * cfg.local_map_scans.max(1)),
-                max_gap_s: cfg.max_gap_s,
-                predicted: None,
-                jumped_last: false,
-                jump_rad: cfg.odometry_jump_deg.to_radians(),
             },
             frames,
             order: Vec::with_capacity(cfg.kept_frames()),
@@ -788,9 +790,9 @@ impl Estimator {
         for s in &mut self.local.scans {
             s.valid = false;
         }
-        self.local.last_stamp = None;
-        self.local.predicted = None;
-        self.local.ndt.clear_target();
+        self.local.odometry.last_stamp = None;
+        self.local.odometry.predicted = None;
+        self.local.odometry.ndt.clear_target();
     }
 
     /// The line points of the newest window frame (for overlays).
@@ -1879,13 +1881,18 @@ fn objected_by(
 /// (owned apart from the image half so the two run side by side).
 struct LocalMap {
     lidar: LidarFeatures,
-    ndt: Ndt,
+    odometry: Odometry,
     scans: Vec<StoredScan>,
     newest: usize,
+    merged: LineCloud,
+}
+
+/// The scan-to-scan registration and the pose it integrates.
+struct Odometry {
+    ndt: Ndt,
     odom: Pose,
     motion: Pose,
     last_stamp: Option<f64>,
-    merged: LineCloud,
     max_gap_s: f64,
     /// The last motion taken for the vehicle's (a jump's is not): what the next one is compared to.
     predicted: Option<(Pose, f64)>,
@@ -1903,40 +1910,42 @@ impl LocalMap {
         k: &Intrinsics,
         t: &Pose,
     ) -> (LidarStats, LocalMapStatus) {
-        let status = self.register(scan, stamp_s);
+        let slot = (self.newest + 1) % self.scans.len();
+        self.newest = slot;
+        let LocalMap {
+            lidar,
+            odometry,
+            scans,
+            ..
+        } = self;
+        let lines = &mut scans[slot].lines;
+        // The registration and the scan's line points need nothing of each other (the de-skew
+        // below needs the motion): side by side they fill the core the image stage leaves.
+        let (status, stats) = rayon::join(
+            || odometry.advance(scan.points, stamp_s),
+            || lidar.extract(scan, k, t, lines),
+        );
         if let LocalMapStatus::Reset(_) = status {
             for s in self.scans.iter_mut() {
                 s.valid = false;
             }
-            self.odom = Pose::identity();
-            self.motion = Pose::identity();
-            self.predicted = None;
-            self.jumped_last = false;
         }
-        self.last_stamp = Some(stamp_s);
-        self.ndt.set_target(scan.points);
-        let slot = (self.newest + 1) % self.scans.len();
-        self.newest = slot;
-        let stats = {
-            let s = &mut self.scans[slot];
-            let stats = self.lidar.extract(scan, k, t, &mut s.lines);
-            let cfg = self.lidar.config();
-            if cfg.deskew && matches!(status, LocalMapStatus::Registered { .. }) {
-                let period = 1.0 / cfg.rate_hz;
-                self.lidar.deskew(
-                    &mut s.lines,
-                    &self.motion,
-                    period,
-                    cfg.rate_hz,
-                    cfg.trigger_azimuth,
-                );
-            }
-            s.odom = self.odom;
-            s.valid = true;
-            stats
-        };
+        let cfg = self.lidar.config();
+        let s = &mut self.scans[slot];
+        if cfg.deskew && matches!(status, LocalMapStatus::Registered { .. }) {
+            let period = 1.0 / cfg.rate_hz;
+            self.lidar.deskew(
+                &mut s.lines,
+                &self.odometry.motion,
+                period,
+                cfg.rate_hz,
+                cfg.trigger_azimuth,
+            );
+        }
+        s.odom = self.odometry.odom;
+        s.valid = true;
         self.merged.clear();
-        let inv = self.odom.inverse();
+        let inv = self.odometry.odom.inverse();
         let mut merged_scans = 0;
         for s in self.scans.iter().filter(|s| s.valid) {
             let rel = inv * s.odom;
@@ -1968,8 +1977,27 @@ impl LocalMap {
         };
         (stats, status)
     }
+}
 
-    fn register(&mut self, scan: &ScanView<'_>, stamp_s: f64) -> LocalMapStatus {
+impl Odometry {
+    /// Register a scan onto the one before it and make it the target of the next; a reset (first
+    /// scan, time jump, failed registration) restarts the pose at the identity.
+    fn advance(&mut self, points: &[[f32; 4]], stamp_s: f64) -> LocalMapStatus {
+        self.ndt.load(points);
+        let status = self.register(stamp_s);
+        if let LocalMapStatus::Reset(_) = status {
+            self.odom = Pose::identity();
+            self.motion = Pose::identity();
+            self.predicted = None;
+            self.jumped_last = false;
+        }
+        self.last_stamp = Some(stamp_s);
+        self.ndt.target_loaded();
+        status
+    }
+
+    /// Register the scan the NDT has loaded onto the one before it.
+    fn register(&mut self, stamp_s: f64) -> LocalMapStatus {
         let Some(last) = self.last_stamp else {
             return LocalMapStatus::Reset(ResetReason::FirstScan);
         };
@@ -1983,7 +2011,7 @@ impl LocalMap {
         if dt > self.max_gap_s {
             return LocalMapStatus::Reset(ResetReason::TimeGap);
         }
-        match self.ndt.align(scan.points, &self.motion) {
+        match self.ndt.align_loaded(&self.motion) {
             Ok(r) => {
                 let step = r.transform.translation.vector.norm();
                 // 50 m/s or 15° between two scans is not a vehicle: a false optimum.

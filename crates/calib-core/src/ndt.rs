@@ -6,10 +6,34 @@
 //! `w_i` that removes the influence of points without a matching surface (moving cars, new geometry).
 
 use nalgebra::{Matrix3, Matrix6, SymmetricEigen, Vector3, Vector6};
+use rayon::prelude::*;
 
 use crate::geometry::{Delta, Pose, delta_pose};
 
 const EMPTY: u64 = u64::MAX;
+
+/// The source points' share of the normal equations is summed in this many fixed chunks, then the
+/// chunks in order: the result is the same however rayon schedules them (the sidecar's estimates
+/// must equal the offline evaluator's, bit for bit).
+const CHUNKS: usize = 8;
+
+/// One chunk's share of the normal equations.
+#[derive(Clone, Copy)]
+struct Normal {
+    h: Matrix6<f64>,
+    g: Vector6<f64>,
+    matched: usize,
+}
+
+impl Normal {
+    fn zero() -> Self {
+        Normal {
+            h: Matrix6::zeros(),
+            g: Vector6::zeros(),
+            matched: 0,
+        }
+    }
+}
 
 /// Accumulated moments of the points in one voxel.
 #[derive(Clone, Copy, Default)]
@@ -68,6 +92,17 @@ impl VoxelTable {
         Some((f(p[0])? << 42) | (f(p[1])? << 21) | f(p[2])?)
     }
 
+    /// The integer cell coordinates a key was made from.
+    fn coords(key: u64) -> [i64; 3] {
+        let f = |shift: u32| ((key >> shift) & 0x1f_ffff) as i64 - (1 << 20);
+        [f(42), f(21), f(0)]
+    }
+
+    fn key_of_coords(c: [i64; 3]) -> u64 {
+        let f = |v: i64| ((v + (1 << 20)) as u64) & 0x1f_ffff;
+        (f(c[0]) << 42) | (f(c[1]) << 21) | f(c[2])
+    }
+
     #[inline]
     fn hash(key: u64) -> usize {
         (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 20) as usize
@@ -88,11 +123,8 @@ impl VoxelTable {
         }
     }
 
-    /// Insert a point; `false` when the table is full (the point is then ignored).
-    fn add(&mut self, p: [f32; 3]) -> bool {
-        let Some(key) = self.key_of(p) else {
-            return false;
-        };
+    /// The slot of `key`, inserted empty when new; `None` when the table is full.
+    fn slot(&mut self, key: u64) -> Option<&mut Slot> {
         let mut i = Self::hash(key) & self.mask;
         loop {
             let k = self.keys[i];
@@ -102,7 +134,7 @@ impl VoxelTable {
             if k == EMPTY {
                 // Keep the load factor at most one half so probes stay short.
                 if self.used.len() * 2 >= self.keys.len() {
-                    return false;
+                    return None;
                 }
                 self.keys[i] = key;
                 self.used.push(i as u32);
@@ -110,7 +142,17 @@ impl VoxelTable {
             }
             i = (i + 1) & self.mask;
         }
-        let s = &mut self.slots[i];
+        Some(&mut self.slots[i])
+    }
+
+    /// Insert a point; `false` when the table is full (the point is then ignored).
+    fn add(&mut self, p: [f32; 3]) -> bool {
+        let Some(key) = self.key_of(p) else {
+            return false;
+        };
+        let Some(s) = self.slot(key) else {
+            return false;
+        };
         let (x, y, z) = (p[0] as f64, p[1] as f64, p[2] as f64);
         s.count += 1;
         s.sum[0] += x;
@@ -123,6 +165,19 @@ impl VoxelTable {
         s.sq[4] += y * z;
         s.sq[5] += z * z;
         true
+    }
+
+    /// Merge the moments of a finer voxel into this table's cell `key`.
+    fn merge(&mut self, key: u64, m: &Slot) {
+        if let Some(s) = self.slot(key) {
+            s.count += m.count;
+            for i in 0..3 {
+                s.sum[i] += m.sum[i];
+            }
+            for i in 0..6 {
+                s.sq[i] += m.sq[i];
+            }
+        }
     }
 }
 
@@ -138,7 +193,8 @@ struct Cell {
 pub struct NdtConfig {
     /// Target cell size (metres).
     pub resolution_m: f32,
-    /// Source down-sampling voxel (metres).
+    /// Source down-sampling voxel (metres), rounded down to the target resolution over a power of
+    /// two (the voxels' moments make the target cells, so they must nest in them).
     pub source_voxel_m: f32,
     /// Points farther than this are not registered (sparse, and the far field carries little).
     pub max_range_m: f32,
@@ -244,11 +300,17 @@ fn ground_height(points: &[[f32; 4]]) -> f32 {
     f32::NEG_INFINITY
 }
 
+/// No cell at this slot.
+const NO_CELL: u32 = u32::MAX;
+
 /// One resolution of the target: voxel moments and the cells derived from them.
 struct TargetGrid {
     table: VoxelTable,
-    cells: Vec<Option<Cell>>,
-    count: usize,
+    /// Per table slot, the index of its cell in `cells`: the registration looks up 7 cells per
+    /// point and iteration, and a dense array of the few thousand cells stays in cache where one
+    /// cell per slot (2¹⁷ of them, 13 MB) did not.
+    cell_of: Vec<u32>,
+    cells: Vec<Cell>,
     res: f32,
 }
 
@@ -258,25 +320,25 @@ impl TargetGrid {
         let n = table.keys.len();
         TargetGrid {
             table,
-            cells: vec![None; n],
-            count: 0,
+            cell_of: vec![NO_CELL; n],
+            cells: Vec::with_capacity(n / 2),
             res,
         }
     }
 
-    fn build(&mut self, points: &[[f32; 4]], max_range: f32, min_points: u32, min_z: f32) {
+    /// Build the cells from the moments of `base`'s voxels, `ratio` of which make one cell along
+    /// each axis (the voxels nest in the cells, so this is the moments of the points themselves).
+    fn build(&mut self, base: &VoxelTable, ratio: i64, min_points: u32) {
         for &u in &self.table.used {
-            self.cells[u as usize] = None;
+            self.cell_of[u as usize] = NO_CELL;
         }
+        self.cells.clear();
         self.table.clear();
-        let r2 = max_range * max_range;
-        for p in points {
-            let q = [p[0], p[1], p[2]];
-            if q[2] >= min_z && q[0] * q[0] + q[1] * q[1] + q[2] * q[2] <= r2 {
-                self.table.add(q);
-            }
+        for &u in &base.used {
+            let c = VoxelTable::coords(base.keys[u as usize]);
+            let parent = VoxelTable::key_of_coords(c.map(|v| v.div_euclid(ratio)));
+            self.table.merge(parent, &base.slots[u as usize]);
         }
-        let mut n = 0;
         for &u in &self.table.used {
             let s = self.table.slots[u as usize];
             if s.count < min_points {
@@ -304,34 +366,47 @@ impl TargetGrid {
             let lam = eig.eigenvalues.map(|l| 1.0 / l.max(floor));
             let info =
                 eig.eigenvectors * Matrix3::from_diagonal(&lam) * eig.eigenvectors.transpose();
-            self.cells[u as usize] = Some(Cell { mean, info });
-            n += 1;
+            self.cell_of[u as usize] = self.cells.len() as u32;
+            self.cells.push(Cell { mean, info });
         }
-        self.count = n;
     }
 }
 
 /// NDT registration on preallocated tables: the target at two resolutions (coarse first, so a metre
-/// of motion along a corridor, where walls and road say nothing, is still within reach) and the
-/// source's voxels.
+/// of motion along a corridor, where walls and road say nothing, is still within reach) and one
+/// scan's voxels.
+///
+/// A scan is voxelised once ([`Ndt::load`]): its voxels' means are the source points of its
+/// registration, and their moments, merged, the target cells for the scan after it. The voxels
+/// nest in the cells (the voxel is the target resolution over a power of two), so the cells are
+/// those of the points themselves, built from a few thousand voxels instead of every point.
 pub struct Ndt {
     cfg: NdtConfig,
     levels: [TargetGrid; 2],
-    source_table: VoxelTable,
+    /// Voxels per cell along each axis, per level.
+    ratios: [i64; 2],
+    voxels: VoxelTable,
     source: Vec<[f32; 3]>,
     has_target: bool,
 }
 
 impl Ndt {
     pub fn new(cfg: NdtConfig) -> Self {
-        let source_table = VoxelTable::new(17, cfg.source_voxel_m);
+        // The largest voxel no bigger than the configured one that nests in the cells.
+        let k = (cfg.resolution_m / cfg.source_voxel_m)
+            .log2()
+            .ceil()
+            .clamp(0.0, 10.0) as i32;
+        let voxel = cfg.resolution_m / (1 << k) as f32;
+        let voxels = VoxelTable::new(17, voxel);
         Ndt {
             levels: [
                 TargetGrid::new(cfg.resolution_m * 2.0),
                 TargetGrid::new(cfg.resolution_m),
             ],
-            source: Vec::with_capacity(source_table.keys.len() / 2),
-            source_table,
+            ratios: [2 << k, 1 << k],
+            source: Vec::with_capacity(voxels.keys.len() / 2),
+            voxels,
             has_target: false,
             cfg,
         }
@@ -349,27 +424,59 @@ impl Ndt {
         self.has_target = false;
     }
 
-    /// Build the target distributions from a scan.
-    pub fn set_target(&mut self, points: &[[f32; 4]]) {
+    /// Voxelise a scan: the ground band, the points within 1 m (the vehicle itself) and those
+    /// beyond `max_range_m` are left out. Replaces the scan loaded before.
+    pub fn load(&mut self, points: &[[f32; 4]]) {
+        self.voxels.clear();
+        let r2 = self.cfg.max_range_m * self.cfg.max_range_m;
         let min_z = ground_height(points) + self.cfg.ground_band_m;
-        for level in &mut self.levels {
-            level.build(
-                points,
-                self.cfg.max_range_m,
-                self.cfg.min_points_per_cell,
-                min_z,
-            );
+        for p in points {
+            let q = [p[0], p[1], p[2]];
+            let d2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2];
+            if q[2] >= min_z && d2 <= r2 && d2 > 1.0 {
+                self.voxels.add(q);
+            }
         }
-        self.has_target = self.levels[1].count > 0;
+        self.source.clear();
+        for &u in &self.voxels.used {
+            let s = self.voxels.slots[u as usize];
+            let c = s.count as f64;
+            self.source.push([
+                (s.sum[0] / c) as f32,
+                (s.sum[1] / c) as f32,
+                (s.sum[2] / c) as f32,
+            ]);
+        }
     }
 
-    /// Register `points` (source) onto the target, starting from `initial` (source → target).
+    /// Make the loaded scan the target of the next registration.
+    pub fn target_loaded(&mut self) {
+        let min_points = self.cfg.min_points_per_cell;
+        for (level, &ratio) in self.levels.iter_mut().zip(&self.ratios) {
+            level.build(&self.voxels, ratio, min_points);
+        }
+        self.has_target = !self.levels[1].cells.is_empty();
+    }
+
+    /// Build the target distributions from a scan ([`Ndt::load`], then [`Ndt::target_loaded`]).
+    pub fn set_target(&mut self, points: &[[f32; 4]]) {
+        self.load(points);
+        self.target_loaded();
+    }
+
+    /// Register `points` (source) onto the target, starting from `initial` (source → target);
+    /// the scan stays loaded.
     pub fn align(&mut self, points: &[[f32; 4]], initial: &Pose) -> Result<NdtResult, NdtError> {
+        self.load(points);
+        self.align_loaded(initial)
+    }
+
+    /// Register the loaded scan onto the target, starting from `initial` (source → target).
+    pub fn align_loaded(&mut self, initial: &Pose) -> Result<NdtResult, NdtError> {
         if !self.has_target {
             return Err(NdtError::NoTarget);
         }
-        self.downsample_source(points);
-        let cells = self.levels[1].count;
+        let cells = self.levels[1].cells.len();
         if self.source.len() < 50 || cells < 20 {
             return Err(NdtError::TooFewPoints {
                 source: self.source.len(),
@@ -419,85 +526,80 @@ impl Ndt {
         })
     }
 
-    fn downsample_source(&mut self, points: &[[f32; 4]]) {
-        self.source_table.clear();
-        let r2 = self.cfg.max_range_m * self.cfg.max_range_m;
-        let min_z = ground_height(points) + self.cfg.ground_band_m;
-        for p in points {
-            let q = [p[0], p[1], p[2]];
-            let d2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2];
-            if q[2] >= min_z && d2 <= r2 && d2 > 1.0 {
-                self.source_table.add(q);
-            }
-        }
-        self.source.clear();
-        for &u in &self.source_table.used {
-            let s = self.source_table.slots[u as usize];
-            let c = s.count as f64;
-            self.source.push([
-                (s.sum[0] / c) as f32,
-                (s.sum[1] / c) as f32,
-                (s.sum[2] / c) as f32,
-            ]);
-        }
-    }
-
     fn normal_equations(&self, grid: &TargetGrid, t: &Pose) -> (Matrix6<f64>, Vector6<f64>, usize) {
-        let mut h = Matrix6::zeros();
-        let mut g = Vector6::zeros();
-        let mut matched = 0;
-        let res = grid.res;
-        // Cauchy scale in Mahalanobis units.
-        let c2 = 9.0;
-        for p in &self.source {
-            let q = t * nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-            let qf = [q.x as f32, q.y as f32, q.z as f32];
-            let mut best: Option<(f64, Vector3<f64>, Matrix3<f64>)> = None;
-            for off in [
-                [0.0, 0.0, 0.0],
-                [res, 0.0, 0.0],
-                [-res, 0.0, 0.0],
-                [0.0, res, 0.0],
-                [0.0, -res, 0.0],
-                [0.0, 0.0, res],
-                [0.0, 0.0, -res],
-            ] {
-                let probe = [qf[0] + off[0], qf[1] + off[1], qf[2] + off[2]];
-                let Some(key) = grid.table.key_of(probe) else {
-                    continue;
-                };
-                let Some(i) = grid.table.find(key) else {
-                    continue;
-                };
-                let Some(cell) = &grid.cells[i] else { continue };
-                let r = q.coords - cell.mean;
-                let m2 = r.dot(&(cell.info * r));
-                if best.as_ref().is_none_or(|b| m2 < b.0) {
-                    best = Some((m2, r, cell.info));
-                }
-            }
-            let Some((m2, r, info)) = best else { continue };
-            if m2 < 9.0 {
-                matched += 1;
-            }
-            let w = 1.0 / (1.0 + m2 / c2);
-            // d(exp(ξ)·q)/dξ = [-[q]×, I]
-            let mut j = nalgebra::Matrix3x6::zeros();
-            j[(0, 1)] = q.z;
-            j[(0, 2)] = -q.y;
-            j[(1, 0)] = -q.z;
-            j[(1, 2)] = q.x;
-            j[(2, 0)] = q.y;
-            j[(2, 1)] = -q.x;
-            j[(0, 3)] = 1.0;
-            j[(1, 4)] = 1.0;
-            j[(2, 5)] = 1.0;
-            let jt_info = j.transpose() * info * w;
-            h += jt_info * j;
-            g += jt_info * r;
-        }
-        (h, g, matched)
+        let mut parts = [Normal::zero(); CHUNKS];
+        let len = self.source.len().div_ceil(CHUNKS).max(1);
+        parts
+            .par_iter_mut()
+            .zip(self.source.par_chunks(len))
+            .for_each(|(part, chunk)| *part = normal_chunk(grid, t, chunk));
+        let sum = parts.iter().fold(Normal::zero(), |a, p| Normal {
+            h: a.h + p.h,
+            g: a.g + p.g,
+            matched: a.matched + p.matched,
+        });
+        (sum.h, sum.g, sum.matched)
     }
+}
+
+/// The normal equations of `points` (source) moved by `t` against the cells of `grid`.
+fn normal_chunk(grid: &TargetGrid, t: &Pose, points: &[[f32; 3]]) -> Normal {
+    let mut n = Normal::zero();
+    let res = grid.res;
+    // Cauchy scale in Mahalanobis units.
+    let c2 = 9.0;
+    for p in points {
+        let q = t * nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+        let qf = [q.x as f32, q.y as f32, q.z as f32];
+        let mut best: Option<(f64, Vector3<f64>, Matrix3<f64>)> = None;
+        for off in [
+            [0.0, 0.0, 0.0],
+            [res, 0.0, 0.0],
+            [-res, 0.0, 0.0],
+            [0.0, res, 0.0],
+            [0.0, -res, 0.0],
+            [0.0, 0.0, res],
+            [0.0, 0.0, -res],
+        ] {
+            let probe = [qf[0] + off[0], qf[1] + off[1], qf[2] + off[2]];
+            let Some(key) = grid.table.key_of(probe) else {
+                continue;
+            };
+            let Some(i) = grid.table.find(key) else {
+                continue;
+            };
+            let c = grid.cell_of[i];
+            if c == NO_CELL {
+                continue;
+            }
+            let cell = &grid.cells[c as usize];
+            let r = q.coords - cell.mean;
+            let m2 = r.dot(&(cell.info * r));
+            if best.as_ref().is_none_or(|b| m2 < b.0) {
+                best = Some((m2, r, cell.info));
+            }
+        }
+        let Some((m2, r, info)) = best else { continue };
+        if m2 < 9.0 {
+            n.matched += 1;
+        }
+        let w = 1.0 / (1.0 + m2 / c2);
+        // d(exp(ξ)·q)/dξ = [-[q]×, I]
+        let mut j = nalgebra::Matrix3x6::zeros();
+        j[(0, 1)] = q.z;
+        j[(0, 2)] = -q.y;
+        j[(1, 0)] = -q.z;
+        j[(1, 2)] = q.x;
+        j[(2, 0)] = q.y;
+        j[(2, 1)] = -q.x;
+        j[(0, 3)] = 1.0;
+        j[(1, 4)] = 1.0;
+        j[(2, 5)] = 1.0;
+        let jt_info = j.transpose() * info * w;
+        n.h += jt_info * j;
+        n.g += jt_info * r;
+    }
+    n
 }
 
 #[cfg(test)]
@@ -588,6 +690,44 @@ mod tests {
             "rotation error {:?}",
             err.rotation.scaled_axis()
         );
+    }
+
+    #[test]
+    fn cells_from_voxels_are_the_cells_of_the_points() {
+        let points = scene();
+        for (resolution_m, source_voxel_m) in [(2.0, 1.0), (2.0, 0.7), (1.5, 2.0)] {
+            let mut ndt = Ndt::new(NdtConfig {
+                resolution_m,
+                source_voxel_m,
+                ..NdtConfig::default()
+            });
+            ndt.set_target(&points);
+            let min_z = ground_height(&points) + ndt.cfg.ground_band_m;
+            let r2 = ndt.cfg.max_range_m * ndt.cfg.max_range_m;
+            for level in &ndt.levels {
+                // The cell moments accumulated from the points one by one.
+                let mut direct = VoxelTable::new(17, level.res);
+                for p in &points {
+                    let d2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2];
+                    if p[2] >= min_z && d2 <= r2 && d2 > 1.0 {
+                        direct.add([p[0], p[1], p[2]]);
+                    }
+                }
+                assert_eq!(direct.used.len(), level.table.used.len());
+                for &u in &direct.used {
+                    let key = direct.keys[u as usize];
+                    let i = level.table.find(key).expect("the same cells");
+                    let (a, b) = (&direct.slots[u as usize], &level.table.slots[i]);
+                    assert_eq!(a.count, b.count, "cell {:?}", VoxelTable::coords(key));
+                    for k in 0..3 {
+                        assert!((a.sum[k] - b.sum[k]).abs() < 1e-6 * a.sum[k].abs().max(1.0));
+                    }
+                    for k in 0..6 {
+                        assert!((a.sq[k] - b.sq[k]).abs() < 1e-6 * a.sq[k].abs().max(1.0));
+                    }
+                }
+            }
+        }
     }
 
     #[test]
