@@ -864,14 +864,7 @@ impl Estimator {
     ) -> Result<Prepared, UpdateError> {
         LidarFeatures::validate(scan).map_err(UpdateError::Scan)?;
         self.image.check(image).map_err(UpdateError::Image)?;
-        let (mut img, mut lidar) = self.stages();
-        let (image, (lidar, local_map)) =
-            rayon::join(|| img.run(image), || lidar.ingest(scan, stamp_s));
-        Ok(Prepared {
-            image: image?,
-            lidar,
-            local_map,
-        })
+        self.prepare_beside(scan, stamp_s, |img| img.run(image))
     }
 
     /// The rest of a frame whose image's line segments [`ImageStage::detect`] already found: its
@@ -885,9 +878,19 @@ impl Estimator {
         if !self.image.has_detection() {
             return Err(UpdateError::Image(ImageError::NotDetected));
         }
+        self.prepare_beside(scan, stamp_s, |img| img.render())
+    }
+
+    /// `image` (some image stage) beside the LiDAR stage on a validated scan.
+    fn prepare_beside(
+        &mut self,
+        scan: &ScanView<'_>,
+        stamp_s: f64,
+        image: impl FnOnce(&mut ImageStage<'_>) -> Result<ImageStats, UpdateError> + Send,
+    ) -> Result<Prepared, UpdateError> {
         let (mut img, mut lidar) = self.stages();
         let (image, (lidar, local_map)) =
-            rayon::join(|| img.render(), || lidar.ingest(scan, stamp_s));
+            rayon::join(|| image(&mut img), || lidar.ingest(scan, stamp_s));
         Ok(Prepared {
             image: image?,
             lidar,

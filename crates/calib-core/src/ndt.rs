@@ -75,7 +75,7 @@ impl VoxelTable {
 
     #[inline]
     fn key_of(&self, p: [f32; 3]) -> Option<u64> {
-        let f = |v: f32| -> Option<u64> {
+        let f = |v: f32| -> Option<i64> {
             let s = v * self.inv_res;
             if !s.is_finite() {
                 return None;
@@ -84,12 +84,9 @@ impl VoxelTable {
             // libm call, 2–3 % of a frame here. The cast saturates; far cells fail the test below.
             let t = s as i64;
             let c = t - ((t as f32) > s) as i64;
-            if c.unsigned_abs() > 1_000_000 {
-                return None;
-            }
-            Some(((c + (1 << 20)) as u64) & 0x1f_ffff)
+            (c.unsigned_abs() <= 1_000_000).then_some(c)
         };
-        Some((f(p[0])? << 42) | (f(p[1])? << 21) | f(p[2])?)
+        Some(Self::key_of_coords([f(p[0])?, f(p[1])?, f(p[2])?]))
     }
 
     /// The integer cell coordinates a key was made from.
@@ -98,6 +95,7 @@ impl VoxelTable {
         [f(42), f(21), f(0)]
     }
 
+    #[inline]
     fn key_of_coords(c: [i64; 3]) -> u64 {
         let f = |v: i64| ((v + (1 << 20)) as u64) & 0x1f_ffff;
         (f(c[0]) << 42) | (f(c[1]) << 21) | f(c[2])
