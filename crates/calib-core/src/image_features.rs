@@ -130,6 +130,9 @@ pub struct ScoreMap {
     pub width: usize,
     pub height: usize,
     pub data: Vec<f32>,
+    /// `width − 1` and `height − 1` as floats: a lookup's whole bounds test, in the float domain.
+    last_u: f32,
+    last_v: f32,
 }
 
 impl ScoreMap {
@@ -138,6 +141,8 @@ impl ScoreMap {
             width,
             height,
             data: vec![0.0; width * height],
+            last_u: width as f32 - 1.0,
+            last_v: height as f32 - 1.0,
         }
     }
 
@@ -148,6 +153,8 @@ impl ScoreMap {
             width: 0,
             height: 0,
             data: Vec::new(),
+            last_u: -1.0,
+            last_v: -1.0,
         }
     }
 
@@ -158,18 +165,17 @@ impl ScoreMap {
     /// Bilinear lookup with pixel centres at integer coordinates; 0 outside the image.
     #[inline(always)]
     pub fn sample(&self, u: f32, v: f32) -> f32 {
-        // `u >= 0` is false for NaN, so non-finite projections score zero too.
-        if !(u >= 0.0 && v >= 0.0) {
+        // `u >= 0` is false for NaN, so non-finite projections score zero too. `u < width − 1` is
+        // `⌊u⌋ + 1 < width` (both sides integers or compared exactly), the test in the float domain:
+        // after it the truncation to i32 is exact and in range. Truncating to usize instead cost
+        // ~30 instructions a lookup (the conversion saturates over u64), about half of all of them.
+        if !(u >= 0.0 && v >= 0.0 && u < self.last_u && v < self.last_v) {
             return 0.0;
         }
-        let x0 = u as usize;
-        let y0 = v as usize;
-        if x0 + 1 >= self.width || y0 + 1 >= self.height {
-            return 0.0;
-        }
+        let (x0, y0) = (u as i32, v as i32);
         let fx = u - x0 as f32;
         let fy = v - y0 as f32;
-        let i = y0 * self.width + x0;
+        let i = y0 as usize * self.width + x0 as usize;
         let d = &self.data;
         let top = d[i] + fx * (d[i + 1] - d[i]);
         let bot = d[i + self.width] + fx * (d[i + self.width + 1] - d[i + self.width]);
