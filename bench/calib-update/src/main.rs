@@ -10,7 +10,9 @@
 //! third times what is left once the scan is there when the image came first and its line
 //! segments were found before (the maps beside the LiDAR stage, [`Estimator::prepare_detected`],
 //! then the search), as the daemon does when scans come after their images (a sweep ends after the
-//! camera fires).
+//! camera fires). The last two run the next frame's refinement climb between frames, as the daemon
+//! does once it has published ([`Estimator::refine_ahead`]; its own row, not in theirs): the first
+//! estimator climbs inside its search.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -65,7 +67,8 @@ fn main() -> Result<()> {
         .collect();
 
     let new_hist = || Histogram::<u64>::new_with_bounds(1, 60_000_000, 3);
-    let (mut h_img, mut h_lidar, mut h_search, mut h_total, mut h_after) = (
+    let (mut h_img, mut h_lidar, mut h_search, mut h_total, mut h_after, mut h_between) = (
+        new_hist()?,
         new_hist()?,
         new_hist()?,
         new_hist()?,
@@ -102,11 +105,15 @@ fn main() -> Result<()> {
         let t = Instant::now();
         deployed.update(&frame.image.view(), &scan, frame.stamp_s, f as u64)?;
         h_total.record(us(t))?;
+        deployed.refine_ahead();
         ahead.stages().0.detect(&frame.image.view())?;
         let t = Instant::now();
         let prepared = ahead.prepare_detected(&scan, frame.stamp_s)?;
         let _ = ahead.search(f as u64, prepared);
         h_after.record(us(t))?;
+        let t = Instant::now();
+        ahead.refine_ahead();
+        h_between.record(us(t))?;
     }
     println!(
         "per-frame update on {} ({} frames, {} loops), {} threads",
@@ -125,6 +132,7 @@ fn main() -> Result<()> {
         ("search + gate + confidence", &h_search),
         ("total update (stages in parallel)", &h_total),
         ("after the scan, lines found ahead", &h_after),
+        ("between frames: next refine climb", &h_between),
     ] {
         let q = |p: f64| h.value_at_quantile(p) as f64 / 1000.0;
         println!(
@@ -138,7 +146,7 @@ fn main() -> Result<()> {
     }
     let q = |h: &Histogram<u64>, p: f64| h.value_at_quantile(p) as f64 / 1000.0;
     println!(
-        "{{\"frames\": {total_frames}, \"image_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}, \"lidar_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}, \"search_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}, \"total_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}, \"max\": {:.2}}}, \"after_scan_lines_ahead_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}}}",
+        "{{\"frames\": {total_frames}, \"image_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}, \"lidar_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}, \"search_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}, \"total_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}, \"max\": {:.2}}}, \"after_scan_lines_ahead_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}, \"between_frames_refine_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}}}",
         q(&h_img, 0.5),
         q(&h_img, 0.99),
         q(&h_lidar, 0.5),
@@ -149,7 +157,9 @@ fn main() -> Result<()> {
         q(&h_total, 0.99),
         h_total.max() as f64 / 1000.0,
         q(&h_after, 0.5),
-        q(&h_after, 0.99)
+        q(&h_after, 0.99),
+        q(&h_between, 0.5),
+        q(&h_between, 0.99)
     );
     Ok(())
 }

@@ -11,7 +11,7 @@ use crate::lidar_features::{
 };
 use crate::ndt::{Ndt, NdtConfig, NdtError};
 use crate::score::{ClassWeighting, Stage, WindowFrame};
-use crate::search::{Bounds, Neighbourhood, Searcher, Steps};
+use crate::search::{Bounds, Neighbourhood, SearchOutcome, Searcher, Steps};
 use crate::translation::TranslationProfile;
 
 /// Every tunable of the estimator, with the values the README's numbers were measured with.
@@ -559,6 +559,8 @@ pub struct FrameReport {
     pub moves: usize,
     pub evaluations: usize,
     pub grey_share: f32,
+    /// The refinement took the climb [`Estimator::refine_ahead`] ran before this frame.
+    pub climbed_ahead: bool,
 }
 
 /// The output of the feature stages, input of [`Estimator::search`].
@@ -688,6 +690,31 @@ pub struct Estimator {
     /// First image row the next image is processed from: the highest projected line point of the
     /// newest frame, less `ROW_MARGIN_PX` (0 until a frame has been seen).
     row_start: usize,
+    /// The next frame's refinement climb, run ahead of it by [`Estimator::refine_ahead`].
+    ahead: Option<RefineAhead>,
+}
+
+/// A refinement climb run before its frame came, with what it was run on: it stands in for the
+/// climb the frame's search would run only when that search would run it on the same frames from
+/// the same extrinsic.
+#[derive(Clone, Copy)]
+struct RefineAhead {
+    start: Pose,
+    ids: [u64; MAX_KEPT],
+    frames: usize,
+    outcome: SearchOutcome,
+}
+
+impl RefineAhead {
+    fn matches(&self, start: &Pose, frames: &[&WindowFrame]) -> bool {
+        self.start == *start
+            && self.frames == frames.len()
+            && self
+                .ids
+                .iter()
+                .zip(frames)
+                .all(|(&id, f)| id == f.id && id != 0)
+    }
 }
 
 /// Rows kept above the highest line point seen: covers a few degrees of pitch change between frames.
@@ -748,6 +775,7 @@ impl Estimator {
             ),
             next_frame_id: 0,
             row_start: 0,
+            ahead: None,
             k,
             initial,
             accepted: initial,
@@ -782,6 +810,7 @@ impl Estimator {
 
     /// Forget the window and the local map (a seam in the input).
     pub fn reset(&mut self) {
+        self.ahead = None;
         self.order.clear();
         self.epoch = 0;
         self.mount_frames = 0;
@@ -958,6 +987,7 @@ impl Estimator {
         };
         let spare = self.spare;
         let before_update = self.accepted;
+        let ahead = self.ahead.take();
         self.select_points(spare);
         self.row_start = self.highest_row(spare);
         let frame = &mut self.frames[spare];
@@ -984,6 +1014,7 @@ impl Estimator {
             moves: 0,
             evaluations: 0,
             grey_share: 0.0,
+            climbed_ahead: false,
         };
         if nh + nv < self.cfg.min_points || image.segments_kept < self.cfg.min_segments {
             return report;
@@ -1037,13 +1068,7 @@ impl Estimator {
             self.correcting = true;
         }
 
-        let bounds = Bounds {
-            reference: self.initial,
-            max_rot: self.cfg.max_offset_deg.to_radians(),
-            max_trans: self.cfg.max_offset_m,
-            start: self.accepted,
-            max_update_rot: self.cfg.max_update_deg.to_radians(),
-        };
+        let bounds = self.bounds();
         // Coarse climb on the wide map (its steps' translation part is zero: rotation only, where the
         // wide map has no translation resolution anyway), then, once enough points sit near lines,
         // the fine 6-DoF climb on the thin map from there. Running the coarse climb every frame keeps
@@ -1296,11 +1321,23 @@ impl Estimator {
         if report.update.is_none()
             && self.cfg.refine_frames > 0
             && epoch > 0
-            && span >= self.cfg.refine_min_frames
+            // The climb needs a frame besides the newest.
+            && span >= self.cfg.refine_min_frames.max(2)
         {
             let long = &kept[m - span..];
-            if let Some(refined) = refine(&mut self.searcher, &self.cfg, long, window, &k, &bounds)
-            {
+            let climbed = ahead
+                .filter(|a| a.matches(&self.accepted, &long[..span - 1]))
+                .map(|a| a.outcome);
+            report.climbed_ahead = climbed.is_some();
+            if let Some(refined) = refine(
+                &mut self.searcher,
+                &self.cfg,
+                long,
+                window,
+                &k,
+                &bounds,
+                climbed,
+            ) {
                 let after = self.searcher.neighbourhood(
                     window,
                     &k,
@@ -1368,6 +1405,70 @@ impl Estimator {
             self.carry_older_frames(&l, newest);
         }
         report
+    }
+
+    /// Where a search starts and what it may not leave.
+    fn bounds(&self) -> Bounds {
+        Bounds {
+            reference: self.initial,
+            max_rot: self.cfg.max_offset_deg.to_radians(),
+            max_trans: self.cfg.max_offset_m,
+            start: self.accepted,
+            max_update_rot: self.cfg.max_update_deg.to_radians(),
+        }
+    }
+
+    /// Runs the next frame's refinement climb now, over the kept frames it would climb over: the
+    /// refinement climbs over its frames but the newest, which joins only its test, so the climb
+    /// (about half of a search's time on KITTI) can run between frames, off the path from a scan to
+    /// its estimate. The next [`Estimator::search`] uses it when it reaches the refinement on those
+    /// frames from the same extrinsic (nothing else changed it), and climbs itself otherwise: the
+    /// estimates are the same whether this runs or not.
+    pub fn refine_ahead(&mut self) {
+        self.ahead = None;
+        if self.cfg.refine_frames == 0 || self.order.is_empty() {
+            return;
+        }
+        // The counters as the next frame's search will have them once the frame is pushed.
+        let m = (self.order.len() + 1)
+            .min(self.cfg.kept_frames())
+            .min(MAX_KEPT);
+        let epoch = if self.epoch > 0 {
+            (self.epoch + 1).min(m)
+        } else {
+            0
+        };
+        let span = (self.mount_frames + 1).min(m).clamp(epoch, m);
+        if epoch == 0 || span < self.cfg.refine_min_frames.max(2) {
+            return;
+        }
+        let climb = span - 1;
+        let mut frames: [&WindowFrame; MAX_KEPT] = [&self.frames[self.spare]; MAX_KEPT];
+        let mut ids = [0u64; MAX_KEPT];
+        for ((slot, id), &i) in frames
+            .iter_mut()
+            .zip(ids.iter_mut())
+            .zip(&self.order[self.order.len() - climb..])
+        {
+            *slot = &self.frames[i];
+            *id = self.frames[i].id;
+        }
+        let bounds = self.bounds();
+        let outcome = refine_climb(
+            &mut self.searcher,
+            &self.cfg,
+            &frames[..climb],
+            &self.k,
+            &bounds,
+            &bounds.start,
+            self.cfg.fine_steps,
+        );
+        self.ahead = Some(RefineAhead {
+            start: self.accepted,
+            ids,
+            frames: climb,
+            outcome,
+        });
     }
 
     /// Move the points of every kept frame but the `newest` by the mount's move `l` (a rotation
@@ -1478,7 +1579,7 @@ fn thin_rotation_climb(
     start: &Pose,
     budget: usize,
     bounds: &Bounds,
-) -> crate::search::SearchOutcome {
+) -> SearchOutcome {
     let rotation = |s: Steps| Steps { trans: 0.0, ..s };
     searcher.climb(
         frames,
@@ -1511,8 +1612,10 @@ impl EstimatorConfig {
 }
 
 /// The refinement: a rotation-only climb on the thin map over the frames since the last accepted
-/// correction, from the published extrinsic; the result if it beats the published extrinsic by
-/// `refine_z` standard errors over those frames and in every frame of the window.
+/// correction but the newest (`climbed`, when it was run ahead of the frame, see
+/// [`Estimator::refine_ahead`]), from the published extrinsic, then the finest steps over all of
+/// them; the result if it beats the published extrinsic by `refine_z` standard errors over those
+/// frames and in every frame of the window.
 fn refine(
     searcher: &mut Searcher,
     cfg: &EstimatorConfig,
@@ -1520,22 +1623,37 @@ fn refine(
     window: &[&WindowFrame],
     k: &Intrinsics,
     bounds: &Bounds,
+    climbed: Option<SearchOutcome>,
 ) -> Option<Pose> {
-    let bounds = Bounds {
-        max_update_rot: cfg.refine_max_deg.to_radians(),
-        ..*bounds
-    };
-    let budget = cfg
-        .refine_evaluations
-        .min(cfg.refine_frame_evaluations / long.len().max(1));
-    let outcome = thin_rotation_climb(searcher, cfg, long, k, &bounds.start, budget, &bounds);
-    if outcome.moves == 0 {
+    let climbed = climbed.unwrap_or_else(|| {
+        refine_climb(
+            searcher,
+            cfg,
+            &long[..long.len() - 1],
+            k,
+            bounds,
+            &bounds.start,
+            cfg.fine_steps,
+        )
+    });
+    // The newest frame joins for the finest steps, from where the others' climb ended: its last
+    // pass scored those neighbours on them, so this mostly scores the newest frame alone.
+    let polished = refine_climb(
+        searcher,
+        cfg,
+        long,
+        k,
+        bounds,
+        &climbed.pose,
+        cfg.fine_min_steps,
+    );
+    if climbed.moves + polished.moves == 0 {
         return None;
     }
     let (_, total, se) = window_gain(
         long,
         k,
-        &outcome.pose,
+        &polished.pose,
         &bounds.start,
         Stage::Fine,
         cfg.alpha,
@@ -1544,13 +1662,46 @@ fn refine(
     let (each, _, _) = window_gain(
         window,
         k,
-        &outcome.pose,
+        &polished.pose,
         &bounds.start,
         Stage::Fine,
         cfg.alpha,
         0.0,
     );
-    (total > cfg.refine_z * se && each).then_some(outcome.pose)
+    (total > cfg.refine_z * se && each).then_some(polished.pose)
+}
+
+/// The refinement's rotation climb over `frames` from `from`, with steps from `steps` down to the
+/// finest, never further than `refine_max_deg` per axis from `bounds.start`.
+fn refine_climb(
+    searcher: &mut Searcher,
+    cfg: &EstimatorConfig,
+    frames: &[&WindowFrame],
+    k: &Intrinsics,
+    bounds: &Bounds,
+    from: &Pose,
+    steps: Steps,
+) -> SearchOutcome {
+    let bounds = Bounds {
+        max_update_rot: cfg.refine_max_deg.to_radians(),
+        ..*bounds
+    };
+    let budget = cfg
+        .refine_evaluations
+        .min(cfg.refine_frame_evaluations / frames.len().max(1));
+    let rotation = |s: Steps| Steps { trans: 0.0, ..s };
+    searcher.climb(
+        frames,
+        k,
+        from,
+        Stage::Fine,
+        cfg.alpha,
+        rotation(steps),
+        rotation(cfg.fine_min_steps),
+        cfg.max_moves,
+        budget,
+        &bounds,
+    )
 }
 
 /// What the newest-frame search found.
@@ -1764,7 +1915,7 @@ fn coarse_search(
     window: &[&WindowFrame],
     k: &Intrinsics,
     bounds: &Bounds,
-) -> crate::search::SearchOutcome {
+) -> SearchOutcome {
     let (grid_start, _) = searcher.best_rotation_on_grid(
         window,
         k,
@@ -1797,9 +1948,9 @@ fn fine_search(
     cfg: &EstimatorConfig,
     window: &[&WindowFrame],
     k: &Intrinsics,
-    coarse: &crate::search::SearchOutcome,
+    coarse: &SearchOutcome,
     bounds: &Bounds,
-) -> crate::search::SearchOutcome {
+) -> SearchOutcome {
     let mut moves = coarse.moves;
     let mut evaluations = coarse.evaluations;
     let mut outcome = *coarse;
@@ -1829,7 +1980,7 @@ fn fine_search(
         );
         moves += fine.moves;
         evaluations += fine.evaluations;
-        outcome = crate::search::SearchOutcome {
+        outcome = SearchOutcome {
             moves,
             evaluations,
             start_score: coarse.start_score,

@@ -1,9 +1,10 @@
 //! The ways a frame's feature stages can be run — side by side ([`Estimator::update`]), one after
 //! the other, or the line segments first and the rest once the scan is there (the daemon, when an
-//! image comes before its scan) — give the same estimates, bit for bit.
+//! image comes before its scan) — give the same estimates, bit for bit; and so does the daemon's
+//! refinement climb run between frames ([`Estimator::refine_ahead`]).
 
 use calib_core::geometry::{Delta, perturb, pose_to_row_major};
-use calib_core::{Estimator, EstimatorConfig, Prepared, ScanView};
+use calib_core::{Estimator, EstimatorConfig, Prepared, ScanView, UpdateSource};
 use calib_datasets::SyntheticWorld;
 
 #[test]
@@ -16,7 +17,7 @@ fn every_way_of_running_the_feature_stages_gives_the_same_estimates() {
     );
     let new = || Estimator::new(EstimatorConfig::default(), world.intrinsics, start);
     let (mut together, mut in_turn, mut lines_first) = (new(), new(), new());
-    let mut updates = 0;
+    let (mut updates, mut refinements, mut climbed_ahead) = (0, 0, 0);
     for i in 0..12 {
         let f = world.frame(i);
         let image = f.image.view();
@@ -41,6 +42,9 @@ fn every_way_of_running_the_feature_stages_gives_the_same_estimates() {
             .prepare_detected(&scan, f.stamp_s)
             .expect("scan");
         let c = lines_first.search(i as u64, prepared);
+        lines_first.refine_ahead();
+        climbed_ahead += c.climbed_ahead as usize;
+        refinements += (a.update == Some(UpdateSource::Refinement)) as usize;
 
         let bits =
             |r: &calib_core::FrameReport| pose_to_row_major(&r.extrinsic).map(|v| v.to_bits());
@@ -51,6 +55,10 @@ fn every_way_of_running_the_feature_stages_gives_the_same_estimates() {
         updates += a.update.is_some() as usize;
     }
     assert!(updates > 0, "the searches never moved: nothing compared");
+    assert!(
+        refinements > 0 && climbed_ahead >= refinements,
+        "{refinements} refinements, {climbed_ahead} of the frames' refinements climbed ahead"
+    );
 }
 
 #[test]

@@ -1,9 +1,10 @@
 //! After warm-up, none of the three stages allocates: image (LSD, distance transforms, maps), LiDAR
-//! (features, NDT, local map) and search.
+//! (features, NDT, local map) and search (with the refinement climb run between frames).
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
+use calib_core::geometry::{Delta, perturb};
 use calib_core::{Estimator, EstimatorConfig, ScanView};
 use calib_datasets::SyntheticWorld;
 
@@ -46,12 +47,14 @@ fn no_stage_allocates_after_warm_up() {
 
 fn run_frames() {
     let world = SyntheticWorld::new(4);
-    let frames: Vec<_> = (0..8).map(|i| world.frame(i)).collect();
-    let mut est = Estimator::new(
-        EstimatorConfig::default(),
-        world.intrinsics,
-        world.t_cam_lidar,
+    let frames: Vec<_> = (0..10).map(|i| world.frame(i)).collect();
+    // Off the truth, so that a correction is made and the refinement climbs after it.
+    let start = perturb(
+        &world.t_cam_lidar,
+        &Delta::new(0.012, -0.015, 0.01, 0.0, 0.0, 0.0),
     );
+    let mut est = Estimator::new(EstimatorConfig::default(), world.intrinsics, start);
+    let mut climbed_ahead = 0;
     let mut lidar_allocs = Vec::new();
     let mut search_allocs = Vec::new();
     let mut image_allocs = Vec::new();
@@ -63,7 +66,7 @@ fn run_frames() {
             .prepare_lidar(&ScanView { points: &f.scan }, f.stamp_s)
             .expect("scan");
         let a2 = ALLOCS.load(Ordering::Relaxed);
-        let _ = est.search(
+        let rep = est.search(
             i as u64,
             calib_core::Prepared {
                 image,
@@ -71,6 +74,10 @@ fn run_frames() {
                 local_map,
             },
         );
+        est.refine_ahead();
+        if i >= 4 {
+            climbed_ahead += rep.climbed_ahead as usize;
+        }
         let a3 = ALLOCS.load(Ordering::Relaxed);
         image_allocs.push(a1 - a0);
         lidar_allocs.push(a2 - a1);
@@ -78,6 +85,10 @@ fn run_frames() {
     }
     eprintln!(
         "allocations per frame: image {image_allocs:?}, lidar {lidar_allocs:?}, search {search_allocs:?}"
+    );
+    assert!(
+        climbed_ahead > 0,
+        "no refinement climbed ahead after warm-up: its allocations were not measured"
     );
     // Frames 0–3 fill the window and the local map; from then on nothing may allocate.
     assert!(

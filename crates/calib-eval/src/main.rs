@@ -135,6 +135,10 @@ fn run(args: Args) -> Result<()> {
             )
             .map_err(|e| anyhow::anyhow!("frame {f} ({}): {e}", frame.source))?;
         let update_ms = t0.elapsed().as_secs_f64() * 1e3;
+        // As the daemon does once it has published: the next frame's refinement climb.
+        let t1 = Instant::now();
+        est.refine_ahead();
+        let ahead_ms = t1.elapsed().as_secs_f64() * 1e3;
         // On a change, what holding the previous estimate would have given on this frame: its yardstick.
         let replaced = rep
             .update
@@ -189,6 +193,7 @@ fn run(args: Args) -> Result<()> {
             replaced_rot_err_mean_deg: replaced,
             odometry_proposal_rot_err_deg: proposal_err,
             update_ms,
+            ahead_ms,
             rot_err_deg: err.rot_deg.to_vec(),
             rot_err_angle_deg: err.angle_deg,
             trans_err_m: err.trans_m.to_vec(),

@@ -26,6 +26,9 @@ pub struct FrameRecord {
     /// `rot_err_deg`) of its proposal, the previous estimate moved by the jump.
     pub odometry_proposal_rot_err_deg: Option<Vec<f64>>,
     pub update_ms: f64,
+    /// The next frame's refinement climb, run after this frame's estimate as the daemon runs it
+    /// between frames (`Estimator::refine_ahead`); not part of `update_ms`.
+    pub ahead_ms: f64,
     /// Rotation error about the camera x, y, z axes (degrees): rotation vector of `T_est · T_true⁻¹`.
     pub rot_err_deg: Vec<f64>,
     /// Geodesic angle of `T_est · T_true⁻¹` (degrees).
@@ -66,6 +69,8 @@ pub struct Summary {
     pub update_ms_p90: f64,
     pub update_ms_p99: f64,
     pub update_ms_max: f64,
+    pub ahead_ms_p50: f64,
+    pub ahead_ms_p99: f64,
     pub updates_published: usize,
     /// Per publishing test, over the counted frames: how often it published and what its changes did.
     pub updates_by_source: std::collections::BTreeMap<String, SourceSummary>,
@@ -175,6 +180,8 @@ impl Summary {
         let angle = |v: &[f64]| norm(v);
         let mut times: Vec<f64> = records.iter().map(|r| r.update_ms).collect();
         times.sort_by(f64::total_cmp);
+        let mut ahead: Vec<f64> = records.iter().map(|r| r.ahead_ms).collect();
+        ahead.sort_by(f64::total_cmp);
         let mut by_source = std::collections::BTreeMap::<String, SourceSummary>::new();
         for r in &counted {
             if let (Some(src), Some(replaced)) = (&r.update, r.replaced_rot_err_mean_deg) {
@@ -251,6 +258,8 @@ impl Summary {
             update_ms_p90: percentile(&times, 0.9),
             update_ms_p99: percentile(&times, 0.99),
             update_ms_max: times.last().copied().unwrap_or(f64::NAN),
+            ahead_ms_p50: percentile(&ahead, 0.5),
+            ahead_ms_p99: percentile(&ahead, 0.99),
             updates_published: records.iter().filter(|r| r.updated).count(),
             updates_by_source: by_source,
             states,
@@ -302,6 +311,11 @@ impl Summary {
             w,
             "  update time (ms): p50 {:.1}  p90 {:.1}  p99 {:.1}  max {:.1}",
             self.update_ms_p50, self.update_ms_p90, self.update_ms_p99, self.update_ms_max
+        )?;
+        writeln!(
+            w,
+            "  between frames, the next refinement climb (ms): p50 {:.1}  p99 {:.1}",
+            self.ahead_ms_p50, self.ahead_ms_p99
         )?;
         writeln!(
             w,
@@ -357,6 +371,7 @@ mod tests {
             replaced_rot_err_mean_deg: updated.then_some(1.0),
             odometry_proposal_rot_err_deg: None,
             update_ms: 1.0,
+            ahead_ms: 0.5,
             rot_err_deg: vec![err_deg, -err_deg, 0.0],
             rot_err_angle_deg: err_deg,
             trans_err_m: vec![0.0; 3],
