@@ -39,6 +39,9 @@ pub struct Counters {
     /// Processed pairs whose image was worked on before their scan arrived (its line segments, or
     /// the whole image stage when the scan came late).
     pub images_prepared_ahead: u64,
+    /// Processed frames whose refinement took the climb run between frames, after the frame before
+    /// was published.
+    pub refinements_climbed_ahead: u64,
     /// Sequence numbers going backwards or repeating (a restarted producer, a replay seam).
     pub sequence_resets: u64,
     pub extrinsics_published: u64,
@@ -54,6 +57,7 @@ pub struct Latency {
     publish: Histogram<u64>,
     total: Histogram<u64>,
     lines_ahead: Histogram<u64>,
+    refine_ahead: Histogram<u64>,
     rss_start_kib: Option<u64>,
     rss_last_kib: Option<u64>,
     rss_max_kib: u64,
@@ -79,6 +83,9 @@ pub struct LatencyReport {
     /// Camera frame taken → its scan taken, for frames whose line segments were found while their
     /// scan was still to come (not part of `update`, which starts at the scan's publish).
     pub lines_ahead: Percentiles,
+    /// The next frame's refinement climb, run once a frame's extrinsic is published (not part of
+    /// `update`; a next frame that arrives meanwhile waits, which its `wait` shows).
+    pub refine_ahead: Percentiles,
     pub counters: Counters,
     /// Resident memory of the daemon after the first and the last processed frame, and the largest
     /// seen (sampled every frame), KiB.
@@ -107,6 +114,7 @@ impl Latency {
             publish: histogram(),
             total: histogram(),
             lines_ahead: histogram(),
+            refine_ahead: histogram(),
             rss_start_kib: None,
             rss_last_kib: None,
             rss_max_kib: 0,
@@ -132,6 +140,11 @@ impl Latency {
         self.lines_ahead.saturating_record(us.max(1));
     }
 
+    /// How long the next frame's refinement climb took, between frames.
+    pub fn record_refine_ahead(&mut self, us: u64) {
+        self.refine_ahead.saturating_record(us.max(1));
+    }
+
     pub fn report(&self, counters: Counters) -> LatencyReport {
         let p = |h: &Histogram<u64>| Percentiles {
             count: h.len(),
@@ -147,6 +160,7 @@ impl Latency {
             search: p(&self.search),
             publish: p(&self.publish),
             lines_ahead: p(&self.lines_ahead),
+            refine_ahead: p(&self.refine_ahead),
             counters,
             rss_first_frame_kib: self.rss_start_kib,
             rss_last_frame_kib: self.rss_last_kib,

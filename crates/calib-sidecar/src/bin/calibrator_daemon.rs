@@ -7,8 +7,10 @@
 //! scan displaces a queued one (drop-oldest, counted). A camera frame that arrives before its
 //! scan (a camera fires as the sweep passes it; the scan is published when the sweep ends) has its
 //! line segments found at once, the longest part of the image stage, so what waits for the scan is
-//! the LiDAR stage, the maps beside it, and the search. Samples move to the worker as they are;
-//! their payloads are never copied.
+//! the LiDAR stage, the maps beside it, and the search. Once a frame's extrinsic is published, the
+//! worker runs the next frame's refinement climb (`Estimator::refine_ahead`), so that it is not on
+//! the next scan's path to its estimate. Samples move to the worker as they are; their payloads are
+//! never copied.
 //!
 //! The daemon joins the frame streams only once the worker has built its estimator for the camera
 //! info (a few hundred ms, seconds on a VM touching fresh memory): a producer that waits for
@@ -906,6 +908,18 @@ fn worker_loop(
                 tracing::warn!("persisting the accepted extrinsic failed: {err}");
                 bump(counters, |c| c.state_write_failures += 1);
             }
+        }
+        if rep.climbed_ahead {
+            bump(counters, |c| c.refinements_climbed_ahead += 1);
+        }
+        // The next frame's refinement climb now, between frames, off its scan's path to its estimate;
+        // not when its scan is already here: its search climbs only if nothing else changed the
+        // extrinsic, and the result is the same.
+        if !inbox.has_scan() {
+            let t_ahead = now_ns();
+            let _span = tracing::debug_span!("refine_ahead", seq = sh.sequence).entered();
+            e.refine_ahead();
+            latency.record_refine_ahead(us(t_ahead, now_ns()));
         }
     }
     latency
