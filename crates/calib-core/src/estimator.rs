@@ -987,7 +987,6 @@ impl Estimator {
         };
         let spare = self.spare;
         let before_update = self.accepted;
-        let ahead = self.ahead.take();
         self.select_points(spare);
         self.row_start = self.highest_row(spare);
         let frame = &mut self.frames[spare];
@@ -1019,6 +1018,8 @@ impl Estimator {
         if nh + nv < self.cfg.min_points || image.segments_kept < self.cfg.min_segments {
             return report;
         }
+        // Past the frames that never enter the window: a climb run ahead stays for the next frame.
+        let ahead = self.ahead.take();
         // Push: the spare becomes the newest frame; the evicted oldest becomes the spare.
         if self.order.len() == self.cfg.kept_frames() {
             self.spare = self.order.remove(0);
