@@ -149,8 +149,7 @@ fn kitti_drift_run_publishes_changes_that_help() {
     assert_each_source_helps("KITTI paper protocol seed 1", &r, 0.05);
     // The protocol turns the mount every 10 frames; the odometry sees each turn on its own frame
     // and publishes it there unless the image objects. Measured: all 10 steps of seed 1, and nowhere
-    // else; 718 of the 720 steps of protocol seeds 1–72 (3 of them one or two frames later,
-    // deferred).
+    // else; 719 of the 720 steps of protocol seeds 1–72 (4 of them one frame later, deferred).
     let caught: Vec<usize> = (0..n)
         .filter(|&k| r.sources[k] == Some(UpdateSource::OdometryJump))
         .collect();

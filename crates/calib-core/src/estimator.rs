@@ -1316,14 +1316,8 @@ impl Estimator {
                 self.correcting = true;
             }
         }
-        let epoch = self.epoch.min(m);
-        // Without `refine_across_jumps`, every correction resets `mount_frames` with `epoch`.
-        let span = self.mount_frames.clamp(epoch, m);
         if report.update.is_none()
-            && self.cfg.refine_frames > 0
-            && epoch > 0
-            // The climb needs a frame besides the newest.
-            && span >= self.cfg.refine_min_frames.max(2)
+            && let Some(span) = self.refine_span(self.epoch, self.mount_frames, m)
         {
             let long = &kept[m - span..];
             let climbed = ahead
@@ -1408,6 +1402,17 @@ impl Estimator {
         report
     }
 
+    /// How many of the `m` newest kept frames, the newest included, the refinement runs on, from
+    /// the counters `epoch` and `mount_frames` as a search has them after pushing its frame; `None`
+    /// when it does not run (no correction yet, or no frame besides the newest to climb on).
+    fn refine_span(&self, epoch: usize, mount_frames: usize, m: usize) -> Option<usize> {
+        let epoch = epoch.min(m);
+        // Without `refine_across_jumps`, every correction resets `mount_frames` with `epoch`.
+        let span = mount_frames.clamp(epoch, m);
+        (self.cfg.refine_frames > 0 && epoch > 0 && span >= self.cfg.refine_min_frames.max(2))
+            .then_some(span)
+    }
+
     /// Where a search starts and what it may not leave.
     fn bounds(&self) -> Bounds {
         Bounds {
@@ -1427,22 +1432,17 @@ impl Estimator {
     /// estimates are the same whether this runs or not.
     pub fn refine_ahead(&mut self) {
         self.ahead = None;
-        if self.cfg.refine_frames == 0 || self.order.is_empty() {
+        if self.order.is_empty() {
             return;
         }
         // The counters as the next frame's search will have them once the frame is pushed.
         let m = (self.order.len() + 1)
             .min(self.cfg.kept_frames())
             .min(MAX_KEPT);
-        let epoch = if self.epoch > 0 {
-            (self.epoch + 1).min(m)
-        } else {
-            0
-        };
-        let span = (self.mount_frames + 1).min(m).clamp(epoch, m);
-        if epoch == 0 || span < self.cfg.refine_min_frames.max(2) {
+        let epoch = if self.epoch > 0 { self.epoch + 1 } else { 0 };
+        let Some(span) = self.refine_span(epoch, self.mount_frames + 1, m) else {
             return;
-        }
+        };
         let climb = span - 1;
         let mut frames: [&WindowFrame; MAX_KEPT] = [&self.frames[self.spare]; MAX_KEPT];
         let mut ids = [0u64; MAX_KEPT];
@@ -1571,13 +1571,16 @@ impl Estimator {
     }
 }
 
-/// The fine stage's rotation-only climb on the thin map from `start`, within `budget` candidates.
+/// The fine stage's rotation-only climb on the thin map from `start`, with the rotation steps of
+/// `steps` down to the finest, within `budget` candidates.
+#[allow(clippy::too_many_arguments)]
 fn thin_rotation_climb(
     searcher: &mut Searcher,
     cfg: &EstimatorConfig,
     frames: &[&WindowFrame],
     k: &Intrinsics,
     start: &Pose,
+    steps: Steps,
     budget: usize,
     bounds: &Bounds,
 ) -> SearchOutcome {
@@ -1588,7 +1591,7 @@ fn thin_rotation_climb(
         start,
         Stage::Fine,
         cfg.alpha,
-        rotation(cfg.fine_steps),
+        rotation(steps),
         rotation(cfg.fine_min_steps),
         cfg.max_moves,
         budget,
@@ -1690,19 +1693,7 @@ fn refine_climb(
     let budget = cfg
         .refine_evaluations
         .min(cfg.refine_frame_evaluations / frames.len().max(1));
-    let rotation = |s: Steps| Steps { trans: 0.0, ..s };
-    searcher.climb(
-        frames,
-        k,
-        from,
-        Stage::Fine,
-        cfg.alpha,
-        rotation(steps),
-        rotation(cfg.fine_min_steps),
-        cfg.max_moves,
-        budget,
-        &bounds,
-    )
+    thin_rotation_climb(searcher, cfg, frames, k, from, steps, budget, &bounds)
 }
 
 /// What the newest-frame search found.
@@ -1727,7 +1718,16 @@ fn step_search(
 ) -> StepOutcome {
     let coarse = coarse_search(searcher, cfg, newest, k, bounds);
     let budget = cfg.step_evaluations.saturating_sub(coarse.evaluations);
-    let fine = thin_rotation_climb(searcher, cfg, newest, k, &coarse.pose, budget, bounds);
+    let fine = thin_rotation_climb(
+        searcher,
+        cfg,
+        newest,
+        k,
+        &coarse.pose,
+        cfg.fine_steps,
+        budget,
+        bounds,
+    );
     let step = pose_delta(&(fine.pose * bounds.start.inverse()));
     let largest = step.fixed_rows::<3>(0).amax();
     if largest < cfg.step_min_deg.to_radians() {
@@ -1851,6 +1851,7 @@ fn hinted_shift(
             newest,
             k,
             hinted,
+            cfg.fine_steps,
             cfg.step_evaluations,
             &around,
         )
