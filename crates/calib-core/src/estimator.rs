@@ -1641,7 +1641,7 @@ fn refine(
         )
     });
     // The newest frame joins for the finest steps, from where the others' climb ended: its last
-    // pass scored those neighbours on them, so this mostly scores the newest frame alone.
+    // pass scored those neighbours on them, so unless this moves it scores the newest frame alone.
     let polished = refine_climb(
         searcher,
         cfg,
