@@ -119,13 +119,16 @@ fn kitti_replay_through_the_sidecar_gives_the_offline_estimates() {
             .expect("JSON");
     let c = &lat["counters"];
     assert_eq!(c["rejected"], 0, "{lat}");
+    // A loaded machine (another test's processes) can also leave a scan unpaired: its camera frame
+    // gave way to the next in the inbox.
     let dropped = c["dropped_under_pressure"].as_u64().expect("count")
-        + c["lost_in_transport"].as_u64().expect("count");
+        + c["lost_in_transport"].as_u64().expect("count")
+        + c["unpaired_scans"].as_u64().expect("count");
     let processed = c["frames_processed"].as_u64().expect("count") as usize;
     assert_eq!(
         processed as u64 + dropped,
         total as u64,
-        "every frame processed or counted as dropped: {lat}"
+        "every frame processed or counted as dropped or unpaired: {lat}"
     );
     assert!(lat["update"]["p99_ms"].as_f64().expect("p99") > 0.0);
     // The replay publishes each scan at its sweep's end, ~40 ms after its image: the daemon finds
@@ -135,6 +138,11 @@ fn kitti_replay_through_the_sidecar_gives_the_offline_estimates() {
     assert!(
         ahead * 2 >= processed,
         "{ahead} of {processed} frames: {lat}"
+    );
+    // …and the next frame's refinement climb beside them, which its search then takes.
+    assert!(
+        c["refinements_climbed_ahead"].as_u64().expect("count") > 0,
+        "no search took a climb run ahead: {lat}"
     );
 
     // Contract keys, and frames in order.

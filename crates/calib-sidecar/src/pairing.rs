@@ -189,6 +189,15 @@ impl<C, S, I> Inbox<C, S, I> {
         }
     }
 
+    /// Whether a camera frame is waiting (the worker then finds its line segments before anything
+    /// that can wait).
+    pub fn has_camera(&self) -> bool {
+        match self.state.lock() {
+            Ok(g) => g.camera.is_some(),
+            Err(p) => p.into_inner().camera.is_some(),
+        }
+    }
+
     pub fn put_info(&self, info: I) {
         self.with(|s| s.info = Some(info));
     }
@@ -291,13 +300,16 @@ mod tests {
         assert_eq!(inbox.put_scan(1), None);
         assert_eq!(inbox.put_scan(2), Some(1));
         assert!(inbox.has_scan());
+        assert!(!inbox.has_camera());
         for c in [10, 11] {
             inbox.put_camera(c);
         }
+        assert!(inbox.has_camera());
         // The scan first; then the newer camera, the older given way.
         assert!(matches!(inbox.take(Duration::ZERO), Work::Scan(2)));
         assert!(!inbox.has_scan());
         assert!(matches!(inbox.take(Duration::ZERO), Work::Camera(11)));
+        assert!(!inbox.has_camera());
         assert!(matches!(inbox.take(Duration::from_millis(1)), Work::Idle));
         inbox.signal_no_input();
         assert!(matches!(inbox.take(Duration::ZERO), Work::NoInput));
