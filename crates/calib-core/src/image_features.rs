@@ -239,7 +239,8 @@ pub struct ImageFeatures {
     coarse_lut: Vec<f32>,
     fine_lut: Vec<f32>,
     segments: Vec<[f32; 4]>,
-    lsd: LineDetector,
+    /// One detector per band of rows (upper, lower), run side by side.
+    lsd: [LineDetector; 2],
     lsd_offset: f64,
     /// What [`ImageFeatures::detect`] left for [`ImageFeatures::render`]: segments found, first row.
     detected: Option<(usize, usize)>,
@@ -282,6 +283,10 @@ fn lsd_subsample_offset(scale: f64) -> f64 {
     0.5 * (0..n).map(|x| (x as f64 / scale).fract()).sum::<f64>() / n as f64
 }
 
+/// Rows the upper LSD band reaches past the split: enough that a line across it, whose upper segment
+/// stops a working row and a half short of the band's end, still meets the lower one.
+const BAND_OVERLAP_ROWS: usize = 4;
+
 /// Distances beyond this (pixels) map to 0 on both maps: `exp(-160/12) < 2e-6`.
 const LUT_MAX_PX: usize = 160;
 
@@ -308,7 +313,10 @@ impl ImageFeatures {
             coarse_lut,
             fine_lut,
             segments: Vec::with_capacity(4096),
-            lsd: LineDetector::new(w, h, cfg_scale),
+            lsd: [
+                LineDetector::new(w, h / 2 + BAND_OVERLAP_ROWS, cfg_scale),
+                LineDetector::new(w, h.div_ceil(2), cfg_scale),
+            ],
             lsd_offset: lsd_subsample_offset(cfg_scale),
             detected: None,
         }
@@ -384,28 +392,50 @@ impl ImageFeatures {
         if self.cfg.equalize {
             equalize(&mut self.gray[row_start * w..]);
         }
-        let found = self
-            .lsd
-            .detect(&self.gray[row_start * w..], w, rows)
-            .map_err(ImageError::LineDetector)?;
-        let segments_detected = found.len();
+        // LSD on the upper and the lower half of the rows side by side: the single-threaded
+        // detector was most of the image stage's time, on the path whenever a scan comes before
+        // its image's lines are found. Regions stop at a band's edge, so a line across the split
+        // comes as two segments; the upper band reaches `BAND_OVERLAP_ROWS` past the split so that
+        // they overlap rather than leave a gap (its last rows have no gradient). The NFA counts the
+        // whole image's tests, as one detection would.
+        let split = rows / 2;
+        let upper_rows = (split + BAND_OVERLAP_ROWS).min(rows);
+        let gray = &self.gray[row_start * w..];
+        let (upper, lower) = (&gray[..upper_rows * w], &gray[split * w..]);
+        let [lsd_upper, lsd_lower] = &mut self.lsd;
+        let (found_upper, found_lower) = rayon::join(
+            || lsd_upper.detect_band(upper, w, upper_rows, rows),
+            || lsd_lower.detect_band(lower, w, rows - split, rows),
+        );
+        let bands = [
+            (found_upper.map_err(ImageError::LineDetector)?, row_start),
+            (
+                found_lower.map_err(ImageError::LineDetector)?,
+                row_start + split,
+            ),
+        ];
+        let segments_detected = bands.iter().map(|(f, _)| f.len()).sum();
         let top = row_start as f32;
         self.segments.clear();
         let b = self.cfg.border_px as f32;
         let (wf, hf) = (self.width as f32, self.height as f32);
         let off = self.lsd_offset as f32;
-        for s in found {
-            if (s.length() as f64) < self.cfg.min_segment_px {
-                continue;
+        for (found, band_top) in bands {
+            let band_top = band_top as f32;
+            for s in found {
+                if (s.length() as f64) < self.cfg.min_segment_px {
+                    continue;
+                }
+                let (y1, y2) = (s.y1 + band_top, s.y2 + band_top);
+                let inside = |x: f32, y: f32| {
+                    x >= b && y >= b + top && x <= wf - 1.0 - b && y <= hf - 1.0 - b
+                };
+                if !inside(s.x1, y1) && !inside(s.x2, y2) {
+                    continue;
+                }
+                self.segments
+                    .push([s.x1 - off, y1 - off, s.x2 - off, y2 - off]);
             }
-            let (y1, y2) = (s.y1 + top, s.y2 + top);
-            let inside =
-                |x: f32, y: f32| x >= b && y >= b + top && x <= wf - 1.0 - b && y <= hf - 1.0 - b;
-            if !inside(s.x1, y1) && !inside(s.x2, y2) {
-                continue;
-            }
-            self.segments
-                .push([s.x1 - off, y1 - off, s.x2 - off, y2 - off]);
         }
         self.detected = Some((segments_detected, row_start));
         Ok(())
@@ -857,12 +887,12 @@ mod tests {
         }
     }
 
-    #[test]
-    fn maps_peak_on_a_detected_edge() {
-        // A bright rectangle on dark ground: LSD must find its four sides.
+    /// A 200 × 120 image of a bright rectangle (`rows` × columns 50..150) on dark ground, processed
+    /// with the default configuration.
+    fn rectangle_processed(rows: std::ops::Range<u32>) -> (ImageFeatures, ScoreMaps, ImageStats) {
         let (w, h) = (200u32, 120u32);
         let mut img = vec![30u8; (w * h) as usize];
-        for y in 30..90 {
+        for y in rows {
             for x in 50..150 {
                 img[(y * w + x) as usize] = 200;
             }
@@ -877,6 +907,13 @@ mod tests {
             data: &img,
         };
         let stats = f.process(&view, 0, &mut maps).expect("valid image");
+        (f, maps, stats)
+    }
+
+    #[test]
+    fn maps_peak_on_a_detected_edge() {
+        // A bright rectangle on dark ground: LSD must find its four sides.
+        let (_, maps, stats) = rectangle_processed(30..90);
         assert!(stats.segments_kept >= 4, "{stats:?}");
         // The vertical edge between x=49 and x=50 sits at x = 49.5: on the vertical class's map, and
         // not on the horizontal class's (its nearest horizontal side is 30 px away).
@@ -893,6 +930,26 @@ mod tests {
         assert!(fh.sample(100.0, 29.5) > 0.7 && fv.sample(100.0, 29.5) < 0.01);
         let c = &maps.coarse[VERTICAL];
         assert!(c.sample(60.0, 60.0) > off, "coarse map is wider than fine");
+    }
+
+    #[test]
+    fn a_line_across_the_detection_bands_scores_along_its_whole_length() {
+        // LSD runs on the upper and the lower half of the rows apart: the rectangle's vertical
+        // sides cross the split at row 60, and each comes as two segments that overlap there.
+        let (f, maps, _) = rectangle_processed(20..100);
+        let left: Vec<_> = f
+            .segments()
+            .iter()
+            .filter(|s| (s[0] - 49.5).abs() < 1.0 && (s[2] - 49.5).abs() < 1.0)
+            .map(|s| (s[1].min(s[3]), s[1].max(s[3])))
+            .collect();
+        assert_eq!(left.len(), 2, "{:?}", f.segments());
+        assert!(left[0].1 >= left[1].0, "a gap between {left:?}");
+        let fv = &maps.fine[VERTICAL];
+        for y in 24..96 {
+            let on = fv.sample(49.5, y as f32);
+            assert!(on > 0.7, "row {y}: fine score {on} on the side ({left:?})");
+        }
     }
 
     #[test]

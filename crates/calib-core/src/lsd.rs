@@ -183,6 +183,19 @@ impl LineDetector {
         width: usize,
         height: usize,
     ) -> Result<&[LineSegment], LsdError> {
+        self.detect_band(image, width, height, height)
+    }
+
+    /// [`LineDetector::detect`] on a band of rows of a taller image (`image_height` rows): its
+    /// regions stop at the band's edges, and its NFA counts the tests of the whole image, so that a
+    /// band's segments pass the threshold the image's would.
+    pub fn detect_band(
+        &mut self,
+        image: &[u8],
+        width: usize,
+        height: usize,
+        image_height: usize,
+    ) -> Result<&[LineSegment], LsdError> {
         if image.len() != width * height {
             return Err(LsdError::SizeMismatch {
                 expected: width * height,
@@ -211,7 +224,8 @@ impl LineDetector {
 
         let prec = ANGLE_TOLERANCE_DEG.to_radians();
         let p = ANGLE_TOLERANCE_DEG / 180.0;
-        let log_nt = 2.5 * ((w as f64).log10() + (h as f64).log10()) + 11f64.log10();
+        let tested_h = working_size(width, image_height.max(height), self.scale).1;
+        let log_nt = 2.5 * ((w as f64).log10() + (tested_h as f64).log10()) + 11f64.log10();
         let min_region = (-log_nt / p.log10()).ceil() as usize;
         let back = 1.0 / self.scale;
         let LineDetector {
