@@ -171,6 +171,14 @@ impl<C, S, I> Inbox<C, S, I> {
         r
     }
 
+    /// A look at what is queued, without waking the worker.
+    fn peek<R>(&self, f: impl FnOnce(&InboxState<C, S, I>) -> R) -> R {
+        match self.state.lock() {
+            Ok(g) => f(&g),
+            Err(p) => f(&p.into_inner()),
+        }
+    }
+
     /// Queue a camera frame; a queued one gives way.
     pub fn put_camera(&self, c: C) {
         self.with(|s| s.camera = Some(c));
@@ -183,19 +191,13 @@ impl<C, S, I> Inbox<C, S, I> {
 
     /// Whether a scan is waiting (the worker then pairs it before preparing an image ahead).
     pub fn has_scan(&self) -> bool {
-        match self.state.lock() {
-            Ok(g) => g.scan.is_some(),
-            Err(p) => p.into_inner().scan.is_some(),
-        }
+        self.peek(|s| s.scan.is_some())
     }
 
-    /// Whether a camera frame is waiting (the worker then finds its line segments before anything
-    /// that can wait).
-    pub fn has_camera(&self) -> bool {
-        match self.state.lock() {
-            Ok(g) => g.camera.is_some(),
-            Err(p) => p.into_inner().camera.is_some(),
-        }
+    /// Whether a camera frame or a scan is waiting (the worker then takes it before anything that
+    /// can wait).
+    pub fn has_frame(&self) -> bool {
+        self.peek(|s| s.camera.is_some() || s.scan.is_some())
     }
 
     pub fn put_info(&self, info: I) {
@@ -299,17 +301,15 @@ mod tests {
         let inbox: Inbox<u32, u32, ()> = Inbox::default();
         assert_eq!(inbox.put_scan(1), None);
         assert_eq!(inbox.put_scan(2), Some(1));
-        assert!(inbox.has_scan());
-        assert!(!inbox.has_camera());
+        assert!(inbox.has_scan() && inbox.has_frame());
         for c in [10, 11] {
             inbox.put_camera(c);
         }
-        assert!(inbox.has_camera());
         // The scan first; then the newer camera, the older given way.
         assert!(matches!(inbox.take(Duration::ZERO), Work::Scan(2)));
-        assert!(!inbox.has_scan());
+        assert!(!inbox.has_scan() && inbox.has_frame());
         assert!(matches!(inbox.take(Duration::ZERO), Work::Camera(11)));
-        assert!(!inbox.has_camera());
+        assert!(!inbox.has_frame());
         assert!(matches!(inbox.take(Duration::from_millis(1)), Work::Idle));
         inbox.signal_no_input();
         assert!(matches!(inbox.take(Duration::ZERO), Work::NoInput));

@@ -9,8 +9,8 @@
 //! line segments found at once, the longest part of the image stage, so what waits for the scan is
 //! the LiDAR stage, the maps beside it, and the search. Once a frame's extrinsic is published, the
 //! worker runs the next frame's refinement climb (`Estimator::refine_ahead`), so that it is not on
-//! the next scan's path to its estimate, unless the next image or scan is already waiting. Samples move to the worker as they are; their payloads are
-//! never copied.
+//! the next scan's path to its estimate, unless the next image or scan is already waiting.
+//! Samples move to the worker as they are; their payloads are never copied.
 //!
 //! The daemon joins the frame streams only once the worker has built its estimator for the camera
 //! info (a few hundred ms, seconds on a VM touching fresh memory): a producer that waits for
@@ -917,7 +917,7 @@ fn worker_loop(
         // changed the extrinsic, to the same result, and an image waiting for the climb would have
         // its line segments found late (with every update ending after the next image came, the
         // daemon found them ahead for 377–721 of 1,032 frames, against 545–1,033 without the climb).
-        if !inbox.has_scan() && !inbox.has_camera() {
+        if !inbox.has_frame() {
             let t_ahead = now_ns();
             let _span = tracing::debug_span!("refine_ahead", seq = sh.sequence).entered();
             e.refine_ahead();
