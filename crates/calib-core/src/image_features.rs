@@ -162,6 +162,49 @@ impl ScoreMap {
         self.data.is_empty()
     }
 
+    /// [`ScoreMap::sample`] at `N` points at once, into `out`: all the corner reads first, then
+    /// the interpolations. Written point by point, each lookup's arithmetic waits on its own
+    /// reads, and in the daemon (where the line detector and NDT run between searches and push
+    /// the maps out of the cache) the two reads were a third of the search's hot loop; issued
+    /// together, the reads of the `N` points overlap.
+    #[inline(always)]
+    pub fn sample_n<const N: usize>(&self, us: &[f32; N], vs: &[f32; N], out: &mut [f32; N]) {
+        if self.data.len() < self.width + 2 {
+            // An empty map ([`ScoreMap::empty`]) or one without two rows: nothing is inside.
+            out.fill(0.0);
+            return;
+        }
+        let (mut idx, mut fx, mut fy) = ([0usize; N], [0.0f32; N], [0.0f32; N]);
+        let mut inside = [false; N];
+        for k in 0..N {
+            let (u, v) = (us[k], vs[k]);
+            // The bounds test of `sample`; a point outside reads pixel 0 and scores 0.
+            if u >= 0.0 && v >= 0.0 && u < self.last_u && v < self.last_v {
+                let (x0, y0) = (u as i32, v as i32);
+                fx[k] = u - x0 as f32;
+                fy[k] = v - y0 as f32;
+                idx[k] = y0 as usize * self.width + x0 as usize;
+                inside[k] = true;
+            }
+        }
+        let d = &self.data;
+        let mut c = [[0.0f32; 4]; N];
+        for k in 0..N {
+            let i = idx[k];
+            c[k] = [d[i], d[i + 1], d[i + self.width], d[i + self.width + 1]];
+        }
+        for k in 0..N {
+            let [a, b, e, f] = c[k];
+            let top = a + fx[k] * (b - a);
+            let bot = e + fx[k] * (f - e);
+            out[k] = if inside[k] {
+                top + fy[k] * (bot - top)
+            } else {
+                0.0
+            };
+        }
+    }
+
     /// Bilinear lookup with pixel centres at integer coordinates; 0 outside the image.
     #[inline(always)]
     pub fn sample(&self, u: f32, v: f32) -> f32 {
@@ -802,6 +845,39 @@ fn edt_1d(f: &[f32], d: &mut [f32], v: &mut [usize], z: &mut [f32]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sample_n_equals_sample_inside_outside_and_on_the_border() {
+        let mut map = ScoreMap::new(7, 5);
+        for (i, v) in map.data.iter_mut().enumerate() {
+            *v = (i as f32 * 0.37).sin().abs();
+        }
+        let pts = [
+            (0.5, 0.25),
+            (5.99, 3.99),
+            (6.0, 2.0),
+            (2.5, 4.0),
+            (-0.01, 1.0),
+            (3.25, 1.75),
+            (f32::NAN, 1.0),
+            (1.0, f32::INFINITY),
+        ];
+        let us = pts.map(|p| p.0);
+        let vs = pts.map(|p| p.1);
+        let mut out = [1.0f32; 8];
+        map.sample_n(&us, &vs, &mut out);
+        for (k, &(u, v)) in pts.iter().enumerate() {
+            assert_eq!(
+                out[k].to_bits(),
+                map.sample(u, v).to_bits(),
+                "at ({u}, {v})"
+            );
+        }
+        assert!(out[0] > 0.0 && out[5] > 0.0, "inside points read the map");
+        let mut out = [1.0f32; 8];
+        ScoreMap::empty().sample_n(&us, &vs, &mut out);
+        assert_eq!(out, [0.0; 8]);
+    }
 
     fn brute(lines: &[u8], w: usize, h: usize) -> Vec<f32> {
         let pts: Vec<(usize, usize)> = (0..w * h)

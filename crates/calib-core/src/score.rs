@@ -217,15 +217,17 @@ fn sample_point(map: &ScoreMap, proj: &Projection, p: [f32; 3]) -> f32 {
 }
 
 /// Σ M(π(T·p)) over a cloud; the hot loop of the search. The projections of a chunk of points are
-/// computed first, in a loop the compiler vectorises (the division included), then the map lookups
-/// and the sum, in point order as a plain loop would (so the result is bit for bit the same): written
-/// point by point, with the projection's scalar arithmetic, the same sums took 25–30 % longer.
+/// computed first, in a loop the compiler vectorises (the division included), then the chunk's map
+/// lookups ([`ScoreMap::sample_n`], reads before arithmetic), then the sum, in point order as a plain
+/// loop would (so the result is bit for bit the same): written point by point, with the projection's
+/// scalar arithmetic, the same sums took 25–30 % longer; with each lookup's reads next to its
+/// arithmetic, the search stage of `calib-update-bench` took p50 25–30 ms against 22–24 ms.
 #[inline]
 pub fn sum_cloud(map: &ScoreMap, cloud: &PointsSoA, proj: &Projection) -> f32 {
     const CHUNK: usize = 16;
     let m = &proj.m;
     let mut s = 0.0f32;
-    let (mut us, mut vs) = ([0.0f32; CHUNK], [0.0f32; CHUNK]);
+    let (mut us, mut vs, mut vals) = ([0.0f32; CHUNK], [0.0f32; CHUNK], [0.0f32; CHUNK]);
     let chunks = cloud
         .x
         .chunks(CHUNK)
@@ -244,8 +246,9 @@ pub fn sum_cloud(map: &ScoreMap, cloud: &PointsSoA, proj: &Projection) -> f32 {
             };
             *v = (m[4] * x + m[5] * y + m[6] * z + m[7]) * inv;
         }
-        for ((&u, &v), &w) in us.iter().zip(vs.iter()).zip(ws) {
-            s += w * map.sample(u, v);
+        map.sample_n(&us, &vs, &mut vals);
+        for (&m, &w) in vals.iter().zip(ws) {
+            s += w * m;
         }
     }
     s
