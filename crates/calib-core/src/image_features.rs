@@ -294,6 +294,8 @@ pub struct ImageFeatures {
 struct ClassScratch {
     col_buf: Vec<f32>,
     env_v: Vec<usize>,
+    /// `f(p) + p²` of the envelope's parabolas.
+    env_h: Vec<f32>,
     env_z: Vec<f32>,
     env_out: Vec<f32>,
     box_tmp: Vec<f32>,
@@ -306,6 +308,7 @@ impl ClassScratch {
         ClassScratch {
             col_buf: vec![0.0; n],
             env_v: vec![0; n],
+            env_h: vec![0.0; n],
             env_z: vec![0.0; n + 1],
             env_out: vec![0.0; n],
             box_tmp: vec![0.0; w * h],
@@ -633,8 +636,10 @@ fn class_maps(
         .iter_mut()
         .zip(fine.data[top..].iter_mut())
         .zip(&dist2[top..]);
+    // Through i32, not usize: one conversion instruction instead of a branchy sequence (2³¹ and
+    // beyond saturate, past the table like the usize did).
     for ((c, f), &d2) in cells {
-        let k = d2 as usize;
+        let k = d2 as i32 as usize;
         (*c, *f) = if k < coarse_lut.len() {
             (coarse_lut[k], fine_lut[k])
         } else {
@@ -700,6 +705,7 @@ fn distance_transform(
             &scratch.col_buf[..w],
             &mut scratch.env_out[..w],
             &mut scratch.env_v,
+            &mut scratch.env_h,
             &mut scratch.env_z,
         );
         row.copy_from_slice(&scratch.env_out[..w]);
@@ -721,19 +727,31 @@ fn subtract_local_mean(
     if r == 0 || w == 0 || h == 0 {
         return;
     }
-    for y in 0..h {
-        let row = &map[y * w..(y + 1) * w];
-        let out = &mut tmp[y * w..(y + 1) * w];
-        let mut acc: f32 = row[..r.min(w)].iter().sum();
-        for x in 0..w {
-            if x + r < w {
-                acc += row[x + r];
-            }
-            if x > r {
-                acc -= row[x - r - 1];
-            }
-            out[x] = acc;
+    // The running sum along a row is one chain of dependent additions; four rows at a time, the
+    // four chains overlap (the same additions in the same order per row, so the same sums).
+    const ROWS: usize = 4;
+    let mut y = 0;
+    while y < h {
+        let n = ROWS.min(h - y);
+        let rows = &map[y * w..(y + n) * w];
+        let out = &mut tmp[y * w..(y + n) * w];
+        let mut acc = [0.0f32; ROWS];
+        for (j, a) in acc.iter_mut().enumerate().take(n) {
+            *a = rows[j * w..j * w + r.min(w)].iter().sum();
         }
+        for x in 0..w {
+            for (j, a) in acc.iter_mut().enumerate().take(n) {
+                let row = &rows[j * w..(j + 1) * w];
+                if x + r < w {
+                    *a += row[x + r];
+                }
+                if x > r {
+                    *a -= row[x - r - 1];
+                }
+                out[j * w + x] = *a;
+            }
+        }
+        y += n;
     }
     let (col, inv_w) = (&mut col[..w], &mut inv_w[..w]);
     for (x, v) in inv_w.iter_mut().enumerate() {
@@ -791,7 +809,7 @@ fn equalize(gray: &mut [u8]) {
 }
 
 /// One-dimensional squared distance transform of sampled function `f` into `d`.
-fn edt_1d(f: &[f32], d: &mut [f32], v: &mut [usize], z: &mut [f32]) {
+fn edt_1d(f: &[f32], d: &mut [f32], v: &mut [usize], hv: &mut [f32], z: &mut [f32]) {
     let n = f.len();
     if n == 0 {
         return;
@@ -801,18 +819,23 @@ fn edt_1d(f: &[f32], d: &mut [f32], v: &mut [usize], z: &mut [f32]) {
         d.fill(1e20);
         return;
     };
+    // Indices go to floats through u32 (one conversion instruction; from usize it is a branchy
+    // sequence), and each parabola's `f(p) + p²` is kept with it instead of made again at every
+    // comparison: the same values, so the same distances, bit for bit.
+    let at = |q: usize| q as u32 as f32;
+    let h = |q: usize| f[q] + (q * q) as u32 as f32;
     let mut k = 0usize;
     v[0] = first;
+    hv[0] = h(first);
     z[0] = f32::NEG_INFINITY;
     z[1] = f32::INFINITY;
     for q in first + 1..n {
         if f[q] >= 1e19 {
             continue;
         }
+        let (hq, qf) = (h(q), at(q));
         loop {
-            let p = v[k];
-            let s =
-                ((f[q] + (q * q) as f32) - (f[p] + (p * p) as f32)) / (2.0 * (q as f32 - p as f32));
+            let s = (hq - hv[k]) / (2.0 * (qf - at(v[k])));
             if s <= z[k] && k > 0 {
                 k -= 1;
                 continue;
@@ -820,11 +843,13 @@ fn edt_1d(f: &[f32], d: &mut [f32], v: &mut [usize], z: &mut [f32]) {
             if s <= z[k] {
                 // k == 0 and the new parabola dominates everywhere.
                 v[0] = q;
+                hv[0] = hq;
                 z[0] = f32::NEG_INFINITY;
                 z[1] = f32::INFINITY;
             } else {
                 k += 1;
                 v[k] = q;
+                hv[k] = hq;
                 z[k] = s;
                 z[k + 1] = f32::INFINITY;
             }
@@ -833,11 +858,12 @@ fn edt_1d(f: &[f32], d: &mut [f32], v: &mut [usize], z: &mut [f32]) {
     }
     let mut k = 0usize;
     for (q, dq) in d.iter_mut().enumerate() {
-        while z[k + 1] < q as f32 {
+        let qf = at(q);
+        while z[k + 1] < qf {
             k += 1;
         }
         let p = v[k];
-        let diff = q as f32 - p as f32;
+        let diff = qf - at(p);
         *dq = diff * diff + f[p];
     }
 }
