@@ -829,8 +829,8 @@ fn edt_1d(f: &[f32], d: &mut [f32], v: &mut [usize], hv: &mut [f32], z: &mut [f3
     hv[0] = h(first);
     z[0] = f32::NEG_INFINITY;
     z[1] = f32::INFINITY;
-    for q in first + 1..n {
-        if f[q] >= 1e19 {
+    for (q, &fq) in f.iter().enumerate().skip(first + 1) {
+        if fq >= 1e19 {
             continue;
         }
         let (hq, qf) = (h(q), at(q));
