@@ -581,28 +581,86 @@ fn normal_chunk(grid: &TargetGrid, t: &Pose, points: &[[f32; 3]]) -> Normal {
         if m2 < 9.0 {
             n.matched += 1;
         }
-        let w = 1.0 / (1.0 + m2 / c2);
-        // d(exp(ξ)·q)/dξ = [-[q]×, I]
-        let mut j = nalgebra::Matrix3x6::zeros();
-        j[(0, 1)] = q.z;
-        j[(0, 2)] = -q.y;
-        j[(1, 0)] = -q.z;
-        j[(1, 2)] = q.x;
-        j[(2, 0)] = q.y;
-        j[(2, 1)] = -q.x;
-        j[(0, 3)] = 1.0;
-        j[(1, 4)] = 1.0;
-        j[(2, 5)] = 1.0;
-        let jt_info = j.transpose() * info * w;
-        n.h += jt_info * j;
-        n.g += jt_info * r;
+        add_point(&mut n, &q.coords, &r, &info, 1.0 / (1.0 + m2 / c2));
     }
     n
+}
+
+/// One point's share of the normal equations: `Jᵀ·w·Σ⁻¹·J` into `h`, `Jᵀ·w·Σ⁻¹·r` into `g`, `q`
+/// the moved point, `r` its residual to the cell's mean.
+#[inline(always)]
+fn add_point(n: &mut Normal, q: &Vector3<f64>, r: &Vector3<f64>, info: &Matrix3<f64>, w: f64) {
+    // d(exp(ξ)·q)/dξ = J = [-[q]×, I]. Jᵀ·Σ⁻¹ and (Jᵀ·Σ⁻¹·w)·J written out over J's non-zero
+    // entries: every element is one product or the sum of two (the dense products added exact
+    // zeros and multiplied by exact ones; two terms sum the same in either order), so the
+    // normal equations are the same bit for bit, at a fraction of the 162 multiplications.
+    let (qx, qy, qz) = (q.x, q.y, q.z);
+    let mut jt_info = nalgebra::Matrix6x3::<f64>::zeros();
+    for c in 0..3 {
+        let (a0, a1, a2) = (info[(0, c)], info[(1, c)], info[(2, c)]);
+        jt_info[(0, c)] = -qz * a1 + qy * a2;
+        jt_info[(1, c)] = qz * a0 + -qx * a2;
+        jt_info[(2, c)] = -qy * a0 + qx * a1;
+        jt_info[(3, c)] = a0;
+        jt_info[(4, c)] = a1;
+        jt_info[(5, c)] = a2;
+    }
+    let jt_info = jt_info * w;
+    for a in 0..6 {
+        let (b0, b1, b2) = (jt_info[(a, 0)], jt_info[(a, 1)], jt_info[(a, 2)]);
+        n.h[(a, 0)] += b1 * -qz + b2 * qy;
+        n.h[(a, 1)] += b0 * qz + b2 * -qx;
+        n.h[(a, 2)] += b0 * -qy + b1 * qx;
+        n.h[(a, 3)] += b0;
+        n.h[(a, 4)] += b1;
+        n.h[(a, 5)] += b2;
+    }
+    n.g += jt_info * r;
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_points_normal_equations_equal_the_dense_products_bit_for_bit() {
+        let mut s = 11u64;
+        let mut rnd = || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+        };
+        let (mut fast, mut dense) = (Normal::zero(), Normal::zero());
+        for _ in 0..500 {
+            let q = Vector3::new(rnd() * 60.0, rnd() * 60.0, rnd() * 3.0);
+            let r = Vector3::new(rnd(), rnd(), rnd()) * 0.5;
+            // An information matrix as the cells make them, not exactly symmetric.
+            let m = Matrix3::from_fn(|_, _| rnd());
+            let info = m * m.transpose() + Matrix3::from_fn(|_, _| rnd() * 1e-12);
+            let w = 0.5 + rnd().abs();
+            add_point(&mut fast, &q, &r, &info, w);
+            let mut j = nalgebra::Matrix3x6::zeros();
+            j[(0, 1)] = q.z;
+            j[(0, 2)] = -q.y;
+            j[(1, 0)] = -q.z;
+            j[(1, 2)] = q.x;
+            j[(2, 0)] = q.y;
+            j[(2, 1)] = -q.x;
+            j[(0, 3)] = 1.0;
+            j[(1, 4)] = 1.0;
+            j[(2, 5)] = 1.0;
+            let jt_info = j.transpose() * info * w;
+            dense.h += jt_info * j;
+            dense.g += jt_info * r;
+        }
+        for (a, b) in fast.h.iter().zip(dense.h.iter()) {
+            assert_eq!(a.to_bits(), b.to_bits());
+        }
+        for (a, b) in fast.g.iter().zip(dense.g.iter()) {
+            assert_eq!(a.to_bits(), b.to_bits());
+        }
+    }
 
     /// A box room with a pole: three orthogonal planes constrain all six DoF.
     fn scene() -> Vec<[f32; 4]> {
