@@ -7,10 +7,9 @@
 //! Stages are timed one after another on one estimator (image features; LiDAR features with NDT and
 //! the local map; search with gating); `total` is a second estimator running [`Estimator::update`]
 //! with both feature stages in parallel, as the daemon does when a scan comes with its image; a
-//! third times what is left once the scan is there when the image came first and its line
-//! segments were found before (the maps beside the LiDAR stage, [`Estimator::prepare_detected`],
-//! then the search), as the daemon does when scans come after their images (a sweep ends after the
-//! camera fires). The last two run the next frame's refinement climb between frames, as the daemon
+//! third times what is left once the scan is there when the image came first and its image stage
+//! ran before (the LiDAR stage, then the search), as the daemon does when scans come after their
+//! images (a sweep ends after the camera fires). The last two run the next frame's refinement climb between frames, as the daemon
 //! does once it has published ([`Estimator::refine_ahead`]; its own row, not in theirs): the first
 //! estimator climbs inside its search.
 
@@ -106,10 +105,17 @@ fn main() -> Result<()> {
         deployed.update(&frame.image.view(), &scan, frame.stamp_s, f as u64)?;
         h_total.record(us(t))?;
         deployed.refine_ahead();
-        ahead.stages().0.detect(&frame.image.view())?;
+        let image = ahead.prepare_image(&frame.image.view())?;
         let t = Instant::now();
-        let prepared = ahead.prepare_detected(&scan, frame.stamp_s)?;
-        let _ = ahead.search(f as u64, prepared);
+        let (lidar, local_map) = ahead.prepare_lidar(&scan, frame.stamp_s)?;
+        let _ = ahead.search(
+            f as u64,
+            calib_core::Prepared {
+                image,
+                lidar,
+                local_map,
+            },
+        );
         h_after.record(us(t))?;
         let t = Instant::now();
         ahead.refine_ahead();
@@ -131,7 +137,7 @@ fn main() -> Result<()> {
         ("LiDAR features + NDT local map", &h_lidar),
         ("search + gate + confidence", &h_search),
         ("total update (stages in parallel)", &h_total),
-        ("after the scan, lines found ahead", &h_after),
+        ("after the scan, image stage ahead", &h_after),
         ("between frames: next refine climb", &h_between),
     ] {
         let q = |p: f64| h.value_at_quantile(p) as f64 / 1000.0;
@@ -146,7 +152,7 @@ fn main() -> Result<()> {
     }
     let q = |h: &Histogram<u64>, p: f64| h.value_at_quantile(p) as f64 / 1000.0;
     println!(
-        "{{\"frames\": {total_frames}, \"image_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}, \"lidar_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}, \"search_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}, \"total_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}, \"max\": {:.2}}}, \"after_scan_lines_ahead_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}, \"between_frames_refine_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}}}",
+        "{{\"frames\": {total_frames}, \"image_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}, \"lidar_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}, \"search_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}, \"total_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}, \"max\": {:.2}}}, \"after_scan_image_ahead_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}, \"between_frames_refine_ms\": {{\"p50\": {:.2}, \"p99\": {:.2}}}}}",
         q(&h_img, 0.5),
         q(&h_img, 0.99),
         q(&h_lidar, 0.5),

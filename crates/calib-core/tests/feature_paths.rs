@@ -1,7 +1,7 @@
 //! The ways a frame's feature stages can be run — side by side ([`Estimator::update`]), one after
-//! the other, or the line segments first and the rest once the scan is there (the daemon, when an
-//! image comes before its scan) — give the same estimates, bit for bit; and so does the daemon's
-//! refinement climb run between frames ([`Estimator::refine_ahead`]).
+//! the other (the daemon, when an image comes before its scan), or the line segments first and the
+//! maps beside the LiDAR stage once the scan is there — give the same estimates, bit for bit; and
+//! so does the daemon's refinement climb run between frames ([`Estimator::refine_ahead`]).
 
 use calib_core::geometry::{Delta, perturb, pose_to_row_major};
 use calib_core::{Estimator, EstimatorConfig, Prepared, ScanView, UpdateSource};

@@ -6,8 +6,8 @@
 //! the extrinsics publisher. Between them is an inbox of the newest camera frame and scan: a newer
 //! scan displaces a queued one (drop-oldest, counted). A camera frame that arrives before its
 //! scan (a camera fires as the sweep passes it; the scan is published when the sweep ends) has its
-//! line segments found at once, the longest part of the image stage, so what waits for the scan is
-//! the LiDAR stage, the maps beside it, and the search. Once a frame's extrinsic is published, the
+//! image stage (line segments, then the maps) run at once, so what waits for the scan is the LiDAR
+//! stage and the search. Once a frame's extrinsic is published, the
 //! worker runs the next frame's refinement climb (`Estimator::refine_ahead`), so that it is not on
 //! the next scan's path to its estimate, unless the next image or scan is already waiting.
 //! Samples move to the worker as they are; their payloads are never copied.
@@ -616,23 +616,18 @@ type WorkItem = Work<Cam, Scan, CameraInfo>;
 
 /// What [`lines_ahead`] got done before its scan came (or did not).
 enum AheadOutcome {
-    /// The scan came after the line segments were found: the maps and the LiDAR stage are left,
-    /// to run side by side ([`Estimator::prepare_detected`]).
-    Detected(Result<(), UpdateError>, ScanSample, u64),
-    /// The scan came while they were still being found: the LiDAR stage ran beside them, then the
-    /// maps.
+    /// The scan came after the image stage was done: the LiDAR stage is left.
+    Imaged(Result<ImageStats, UpdateError>, ScanSample, u64),
+    /// The scan came while the image stage was still running: the LiDAR stage ran beside it.
     Prepared(Result<Prepared, UpdateError>, ScanSample, u64),
-    /// No scan for it came in time.
-    NoScan(Result<(), UpdateError>),
+    /// No scan for it came in time: the image stage is done and waits with the frame.
+    NoScan(Result<ImageStats, UpdateError>),
 }
 
-/// A camera frame that came before its scan: its line segments (LSD, most of the image stage) are
-/// found on a thread of its own while this one waits for the scan. The maps are made once the scan
-/// is there, just before the search that reads them (see [`ImageFeatures::render`]). Anything
-/// else that arrives meanwhile ends the wait and is handed back in `deferred`; so does no scan
-/// within [`SCAN_WAIT`] (nothing then).
-///
-/// [`ImageFeatures::render`]: calib_core::image_features::ImageFeatures::render
+/// A camera frame that came before its scan: its image stage (line segments, then the maps) runs on
+/// a thread of its own while this one waits for the scan. Anything else that arrives meanwhile
+/// ends the wait and is handed back in `deferred`; so does no scan within [`SCAN_WAIT`] (nothing
+/// then).
 fn lines_ahead(
     e: &mut Estimator,
     camera: &Cam,
@@ -640,42 +635,43 @@ fn lines_ahead(
     pairer: &Pairer<Cam, Scan>,
     deferred: &mut Option<WorkItem>,
 ) -> AheadOutcome {
-    let (image, mut lidar) = e.stages();
+    let (mut image, mut lidar) = e.stages();
     // The view, not the sample, crosses to the thread: a sample is not `Sync`, its pixels are.
     let view = image_view(&camera.0);
     std::thread::scope(|sc| {
         let h = sc.spawn(move || {
             let _span = tracing::debug_span!("lines ahead").entered();
-            let mut image = image;
-            let r = image.detect(&view);
-            (image, r)
+            // The maps too, not only the segments: made after the scan came, beside its LiDAR
+            // stage, they were on its path (in a medium hour through the sidecar, features p50
+            // 24–26 ms, of which the LiDAR stage alone is ~15).
+            image.detect(&view).and_then(|()| image.render())
         });
         let join = |h: std::thread::ScopedJoinHandle<'_, _>| {
             h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))
         };
         let scan = match inbox.take(SCAN_WAIT) {
             Work::Scan(s) if pairer.matches(camera, &s) => s.0,
-            Work::Idle => return AheadOutcome::NoScan(join(h).1),
+            Work::Idle => return AheadOutcome::NoScan(join(h)),
             other => {
                 *deferred = Some(other);
-                return AheadOutcome::NoScan(join(h).1);
+                return AheadOutcome::NoScan(join(h));
             }
         };
         let t_start = now_ns();
         if h.is_finished() {
-            return AheadOutcome::Detected(join(h).1, scan, t_start);
+            return AheadOutcome::Imaged(join(h), scan, t_start);
         }
-        // A scan right behind its image: its LiDAR stage beside the rest of the detection. (Should
-        // the image then be refused, the local map keeps the scan, as the next frame's would.)
+        // A scan right behind its image: its LiDAR stage beside the rest of the image stage.
+        // (Should the image then be refused, the local map keeps the scan, as the next frame's
+        // would.)
         let lidar = {
             let _span = tracing::debug_span!("lidar", seq = scan.user_header().sequence).entered();
             lidar.run(&scan_view(&scan), scan_stamp_s(&scan))
         };
-        let (mut image, detected) = join(h);
-        let prepared = detected.and_then(|()| {
+        let prepared = join(h).and_then(|image| {
             let (lidar, local_map) = lidar?;
             Ok(Prepared {
-                image: image.render()?,
+                image,
                 lidar,
                 local_map,
             })
@@ -788,26 +784,29 @@ fn worker_loop(
                 let outcome = lines_ahead(e, &cam, inbox, &pairer, &mut deferred);
                 let Cam(camera) = cam;
                 let (scan, t_start, prepared) = match outcome {
-                    AheadOutcome::Detected(detected, scan, t_start) => {
+                    AheadOutcome::Imaged(image, scan, t_start) => {
                         let _span =
                             tracing::debug_span!("features", seq = scan.user_header().sequence)
                                 .entered();
-                        let prepared = detected.and_then(|()| {
-                            e.prepare_detected(&scan_view(&scan), scan_stamp_s(&scan))
+                        let prepared = image.and_then(|image| {
+                            e.prepare_lidar(&scan_view(&scan), scan_stamp_s(&scan)).map(
+                                |(lidar, local_map)| Prepared {
+                                    image,
+                                    lidar,
+                                    local_map,
+                                },
+                            )
                         });
                         (scan, t_start, prepared)
                     }
                     AheadOutcome::Prepared(prepared, scan, t_start) => (scan, t_start, prepared),
-                    AheadOutcome::NoScan(detected) => {
-                        // Its scan is late: the image stage is finished now and waits with the
-                        // frame. A refused image is reported when its scan comes.
-                        ahead = detected
-                            .and_then(|()| e.stages().0.render())
-                            .ok()
-                            .map(|stats| Ahead {
-                                camera: camera_key(&camera),
-                                stats,
-                            });
+                    AheadOutcome::NoScan(image) => {
+                        // Its scan is late: the image stage waits with the frame. A refused image
+                        // is reported when its scan comes.
+                        ahead = image.ok().map(|stats| Ahead {
+                            camera: camera_key(&camera),
+                            stats,
+                        });
                         pairer.push_camera(Cam(camera));
                         continue;
                     }
