@@ -9,9 +9,9 @@
 //! with both feature stages in parallel, as the daemon does when a scan comes with its image; a
 //! third times what is left once the scan is there when the image came first and its image stage
 //! ran before (the LiDAR stage, then the search), as the daemon does when scans come after their
-//! images (a sweep ends after the camera fires). The last two run the next frame's refinement climb between frames, as the daemon
-//! does once it has published ([`Estimator::refine_ahead`]; its own row, not in theirs): the first
-//! estimator climbs inside its search.
+//! images (a sweep ends after the camera fires). The last two run the next frame's refinement
+//! climb between frames, as the daemon does once it has published ([`Estimator::refine_ahead`];
+//! its own row, not in theirs): the first estimator climbs inside its search.
 
 use std::path::PathBuf;
 use std::time::Instant;

@@ -496,7 +496,7 @@ impl ImageFeatures {
     /// distance transforms and the score maps. Run just before the search, the maps are in the
     /// cache when it reads them (with the LiDAR stage in between, the estimator bench's search once
     /// took p50 28.8 ms against 24.8 ms); but made beside the LiDAR stage they are on the scan's
-    /// path, and the daemon makes them ahead with the segments (see its `lines_ahead`).
+    /// path, and the daemon makes them ahead with the segments (see its `image_ahead`).
     pub fn render(&mut self, maps: &mut ScoreMaps) -> Result<ImageStats, ImageError> {
         let (segments_detected, row_start) = self.detected.take().ok_or(ImageError::NotDetected)?;
         let w = self.width;

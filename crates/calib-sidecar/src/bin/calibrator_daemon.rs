@@ -614,7 +614,7 @@ fn paired(p: Paired<Cam, Scan>) -> Option<(CameraSample, ScanSample)> {
 
 type WorkItem = Work<Cam, Scan, CameraInfo>;
 
-/// What [`lines_ahead`] got done before its scan came (or did not).
+/// What [`image_ahead`] got done before its scan came (or did not).
 enum AheadOutcome {
     /// The scan came after the image stage was done: the LiDAR stage is left.
     Imaged(Result<ImageStats, UpdateError>, ScanSample, u64),
@@ -628,7 +628,7 @@ enum AheadOutcome {
 /// a thread of its own while this one waits for the scan. Anything else that arrives meanwhile
 /// ends the wait and is handed back in `deferred`; so does no scan within [`SCAN_WAIT`] (nothing
 /// then).
-fn lines_ahead(
+fn image_ahead(
     e: &mut Estimator,
     camera: &Cam,
     inbox: &Inbox<Cam, Scan, CameraInfo>,
@@ -640,11 +640,11 @@ fn lines_ahead(
     let view = image_view(&camera.0);
     std::thread::scope(|sc| {
         let h = sc.spawn(move || {
-            let _span = tracing::debug_span!("lines ahead").entered();
+            let _span = tracing::debug_span!("image ahead").entered();
             // The maps too, not only the segments: made after the scan came, beside its LiDAR
-            // stage, they were on its path (in a medium hour through the sidecar, features p50
-            // 24–26 ms, of which the LiDAR stage alone is ~15).
-            image.detect(&view).and_then(|()| image.render())
+            // stage, they were on its path (through the sidecar in a slow hour, features p50 29–31
+            // ms that way against 17–20 ms with the maps made here).
+            image.run(&view)
         });
         let join = |h: std::thread::ScopedJoinHandle<'_, _>| {
             h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))
@@ -677,6 +677,20 @@ fn lines_ahead(
             })
         });
         AheadOutcome::Prepared(prepared, scan, t_start)
+    })
+}
+
+/// A frame whose image stage ran ahead: its scan's LiDAR stage, and the two together.
+fn with_lidar(
+    e: &mut Estimator,
+    scan: &ScanSample,
+    image: ImageStats,
+) -> Result<Prepared, UpdateError> {
+    let (lidar, local_map) = e.prepare_lidar(&scan_view(scan), scan_stamp_s(scan))?;
+    Ok(Prepared {
+        image,
+        lidar,
+        local_map,
     })
 }
 
@@ -752,16 +766,9 @@ fn worker_loop(
                 let _span =
                     tracing::debug_span!("features", seq = scan.user_header().sequence).entered();
                 let prepared = match early {
-                    Some(a) => e.prepare_lidar(&scan_view(&scan), scan_stamp_s(&scan)).map(
-                        |(lidar, local_map)| {
-                            bump(counters, |c| c.images_prepared_ahead += 1);
-                            Prepared {
-                                image: a.stats,
-                                lidar,
-                                local_map,
-                            }
-                        },
-                    ),
+                    Some(a) => with_lidar(e, &scan, a.stats).inspect(|_| {
+                        bump(counters, |c| c.images_prepared_ahead += 1);
+                    }),
                     None => e.prepare(&image_view(&camera), &scan_view(&scan), scan_stamp_s(&scan)),
                 };
                 (camera, scan, t_start, prepared)
@@ -781,22 +788,14 @@ fn worker_loop(
                 };
                 let t0 = now_ns();
                 ahead = None;
-                let outcome = lines_ahead(e, &cam, inbox, &pairer, &mut deferred);
+                let outcome = image_ahead(e, &cam, inbox, &pairer, &mut deferred);
                 let Cam(camera) = cam;
                 let (scan, t_start, prepared) = match outcome {
                     AheadOutcome::Imaged(image, scan, t_start) => {
                         let _span =
                             tracing::debug_span!("features", seq = scan.user_header().sequence)
                                 .entered();
-                        let prepared = image.and_then(|image| {
-                            e.prepare_lidar(&scan_view(&scan), scan_stamp_s(&scan)).map(
-                                |(lidar, local_map)| Prepared {
-                                    image,
-                                    lidar,
-                                    local_map,
-                                },
-                            )
-                        });
+                        let prepared = image.and_then(|image| with_lidar(e, &scan, image));
                         (scan, t_start, prepared)
                     }
                     AheadOutcome::Prepared(prepared, scan, t_start) => (scan, t_start, prepared),
@@ -914,7 +913,7 @@ fn worker_loop(
         // The next frame's refinement climb now, between frames, off its scan's path to its estimate;
         // not when its scan or its image is already here: its search climbs only if nothing else
         // changed the extrinsic, to the same result, and an image waiting for the climb would have
-        // its line segments found late (with every update ending after the next image came, the
+        // its image stage run late (with every update ending after the next image came, the
         // daemon found them ahead for 377–721 of 1,032 frames, against 545–1,033 without the climb).
         if !inbox.has_frame() {
             let t_ahead = now_ns();
