@@ -44,6 +44,7 @@ struct Args {
 }
 
 fn main() -> Result<()> {
+    calib_core::check_cpu()?;
     let args = Args::parse();
     let source = FrameSource::kitti_raw(&args.kitti_raw).with_context(|| {
         format!(

@@ -62,6 +62,10 @@ struct Args {
 }
 
 fn main() {
+    if let Err(e) = calib_core::check_cpu() {
+        eprintln!("calib-eval: error: {e}");
+        std::process::exit(1);
+    }
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),

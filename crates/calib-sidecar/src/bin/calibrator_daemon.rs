@@ -75,6 +75,10 @@ struct Args {
 }
 
 fn main() {
+    if let Err(e) = calib_core::check_cpu() {
+        eprintln!("calibrator-daemon: error: {e}");
+        std::process::exit(1);
+    }
     calib_sidecar::init_tracing();
     match run(Args::parse()) {
         Ok(()) => {}

@@ -66,6 +66,10 @@ struct Args {
 }
 
 fn main() {
+    if let Err(e) = calib_core::check_cpu() {
+        eprintln!("kitti-replay: error: {e}");
+        std::process::exit(1);
+    }
     calib_sidecar::init_tracing();
     if let Err(e) = run(Args::parse()) {
         eprintln!("kitti-replay: error: {e:#}");

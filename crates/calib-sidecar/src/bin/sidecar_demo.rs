@@ -43,6 +43,10 @@ struct Args {
 const BINARIES: [&str; 3] = ["calibrator-daemon", "extrinsics-listen", "kitti-replay"];
 
 fn main() {
+    if let Err(e) = calib_core::check_cpu() {
+        eprintln!("sidecar-demo: error: {e}");
+        std::process::exit(1);
+    }
     calib_sidecar::init_tracing();
     if let Err(e) = run(Args::parse()) {
         eprintln!("sidecar-demo: error: {e:#}");
