@@ -553,17 +553,31 @@ impl LidarFeatures {
         }
         let dir = if votes >= 0 { 1.0f32 } else { -1.0 };
         let mut ring = 0usize;
-        let mut prev = f32::NAN;
+        // The last point with a finite azimuth (x and y not NaN).
+        let mut prev: Option<(f32, f32)> = None;
         for (i, p) in pts.iter().enumerate() {
-            let az = p[1].atan2(p[0]);
-            if (az - prev) * dir < -std::f32::consts::PI {
-                ring += 1;
-                if ring >= MAX_RINGS {
-                    return 0;
+            let (x, y) = (p[0], p[1]);
+            if let Some((px, py)) = prev {
+                // A new ring is the azimuth stepping back by more than π against the sweep: with
+                // both azimuths in [−π, π], only from above zero to below it (turning the other
+                // way, from below to above), so y changing sign (or touching zero) is necessary.
+                // Only there are the two azimuths computed: the same test on the same values,
+                // without an arctangent for every point of the scan (a quarter of the line-point
+                // extraction's instructions under callgrind).
+                let crosses = if dir > 0.0 {
+                    py >= 0.0 && y <= 0.0
+                } else {
+                    py <= 0.0 && y >= 0.0
+                };
+                if crosses && (y.atan2(x) - py.atan2(px)) * dir < -std::f32::consts::PI {
+                    ring += 1;
+                    if ring >= MAX_RINGS {
+                        return 0;
+                    }
                 }
             }
-            if az.is_finite() {
-                prev = az;
+            if !(x.is_nan() || y.is_nan()) {
+                prev = Some((x, y));
             }
             self.ring_of[i] = ring as u16;
         }
@@ -930,6 +944,72 @@ mod tests {
                 v.x[1]
             );
             assert!((v.y[0] - s).abs() < 1e-6 && (v.y[1] + s).abs() < 1e-6);
+        }
+    }
+
+    /// The rings as the arctangent of every point assigns them: a new ring where the azimuth steps
+    /// back by more than π against the sweep.
+    fn rings_by_every_azimuth(pts: &[[f32; 4]], dir: f32) -> Vec<u16> {
+        let (mut ring, mut prev) = (0u16, f32::NAN);
+        pts.iter()
+            .map(|p| {
+                let az = p[1].atan2(p[0]);
+                if (az - prev) * dir < -std::f32::consts::PI {
+                    ring += 1;
+                }
+                if az.is_finite() {
+                    prev = az;
+                }
+                ring
+            })
+            .collect()
+    }
+
+    /// Rings from the scan order, computing azimuths only where y changes sign, are the rings of the
+    /// rule above, both sweep directions, with NaN returns, signed zeros, points on the axes and
+    /// infinite coordinates among them.
+    #[test]
+    fn ring_breaks_match_the_arctangent_of_every_point() {
+        for dir in [1.0f32, -1.0] {
+            let mut pts = Vec::new();
+            let mut state = 12345u32;
+            let mut noise = || {
+                state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                (state >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+            };
+            for ring in 0..8 {
+                for j in 0..700 {
+                    let a = dir
+                        * (j as f32 / 700.0 * std::f32::consts::TAU - std::f32::consts::PI
+                            + 0.01 * noise());
+                    let r = 10.0 + ring as f32;
+                    let mut p = [r * a.cos(), r * a.sin(), -1.0 + 0.1 * ring as f32, 0.0];
+                    match (ring * 700 + j) % 331 {
+                        0 => p[1] = f32::NAN,
+                        1 => p[0] = f32::NAN,
+                        2 => p[1] = 0.0,
+                        3 => p[1] = -0.0,
+                        4 => (p[0], p[1]) = (-r, 0.0),
+                        5 => (p[0], p[1]) = (-r, -0.0),
+                        6 => p[0] = f32::INFINITY,
+                        7 => p[1] = f32::NEG_INFINITY,
+                        _ => {}
+                    }
+                    pts.push(p);
+                }
+            }
+            let mut f = LidarFeatures::new(LidarConfig::default(), pts.len());
+            let rings = f.rings_from_order(&pts);
+            let expected = rings_by_every_azimuth(&pts, dir);
+            // The eight rings and the breaks the odd points make: a return at y = ±0 behind the
+            // sensor has the azimuth ±π.
+            assert!(rings > 8, "sweep direction {dir}: {rings} rings");
+            assert_eq!(rings, expected[expected.len() - 1] as usize + 1);
+            assert_eq!(
+                f.ring_of[..pts.len()],
+                expected[..],
+                "sweep direction {dir}"
+            );
         }
     }
 }
