@@ -179,13 +179,27 @@ impl ScoreMap {
         for k in 0..N {
             let (u, v) = (us[k], vs[k]);
             // The bounds test of `sample`; a point outside reads pixel 0 and scores 0.
-            if u >= 0.0 && v >= 0.0 && u < self.last_u && v < self.last_v {
-                let (x0, y0) = (u as i32, v as i32);
-                fx[k] = u - x0 as f32;
-                fy[k] = v - y0 as f32;
-                idx[k] = y0 as usize * self.width + x0 as usize;
-                inside[k] = true;
-            }
+            let ok = u >= 0.0 && v >= 0.0 && u < self.last_u && v < self.last_v;
+            // The integer parts through the floats. Inside the map (0 ≤ x < 2²³) adding 2²³ rounds
+            // x to the nearest integer, exactly, and one less where that rounded up is `sample`'s
+            // `as i32`; added to 2²³ again, an integer sits in the mantissa. The compiler issues
+            // these 4 points at a time; the saturating `as i32` it issued one point at a time, six
+            // instructions each (a third of the lookups' instructions). Not `f32::trunc`: without
+            // SSE4.1 (the baseline x86-64 build) that is a library call.
+            let floor = |x: f32| {
+                let r = (x + 8_388_608.0) - 8_388_608.0;
+                if r > x { r - 1.0 } else { r }
+            };
+            let (tu, tv) = (floor(u), floor(v));
+            let int = |t: f32| ((t + 8_388_608.0).to_bits() - 0x4b00_0000) as usize;
+            fx[k] = u - tu;
+            fy[k] = v - tv;
+            idx[k] = if ok {
+                int(tv) * self.width + int(tu)
+            } else {
+                0
+            };
+            inside[k] = ok;
         }
         let d = &self.data;
         let mut c = [[0.0f32; 4]; N];
@@ -904,6 +918,29 @@ mod tests {
         let mut out = [1.0f32; 8];
         ScoreMap::empty().sample_n(&us, &vs, &mut out);
         assert_eq!(out, [0.0; 8]);
+        // Every quarter pixel (the halves are where rounding to nearest ties), each integer and
+        // the float just below it, across the map and past its edges.
+        let mut coords: Vec<f32> = (-4..=28).map(|q| q as f32 * 0.25).collect();
+        coords.extend((0..=7).flat_map(|i| [i as f32, (i as f32).next_down()]));
+        let mut grid: Vec<(f32, f32)> = Vec::new();
+        for &u in &coords {
+            for &v in &coords {
+                grid.push((u, v));
+            }
+        }
+        for chunk in grid.chunks_exact(16) {
+            let us: [f32; 16] = std::array::from_fn(|k| chunk[k].0);
+            let vs: [f32; 16] = std::array::from_fn(|k| chunk[k].1);
+            let mut out = [f32::NAN; 16];
+            map.sample_n(&us, &vs, &mut out);
+            for (k, &(u, v)) in chunk.iter().enumerate() {
+                assert_eq!(
+                    out[k].to_bits(),
+                    map.sample(u, v).to_bits(),
+                    "at ({u}, {v})"
+                );
+            }
+        }
     }
 
     fn brute(lines: &[u8], w: usize, h: usize) -> Vec<f32> {
