@@ -903,18 +903,21 @@ mod tests {
             (f32::NAN, 1.0),
             (1.0, f32::INFINITY),
         ];
-        let us = pts.map(|p| p.0);
-        let vs = pts.map(|p| p.1);
-        let mut out = [1.0f32; 8];
-        map.sample_n(&us, &vs, &mut out);
-        for (k, &(u, v)) in pts.iter().enumerate() {
-            assert_eq!(
-                out[k].to_bits(),
-                map.sample(u, v).to_bits(),
-                "at ({u}, {v})"
-            );
+        // `sample_n` over the points, each value checked against `sample` bit for bit.
+        fn same<const N: usize>(map: &ScoreMap, pts: &[(f32, f32)]) -> [f32; N] {
+            let us: [f32; N] = std::array::from_fn(|k| pts[k].0);
+            let vs: [f32; N] = std::array::from_fn(|k| pts[k].1);
+            let mut out = [f32::NAN; N];
+            map.sample_n(&us, &vs, &mut out);
+            for (k, &(u, v)) in pts.iter().enumerate() {
+                let want = map.sample(u, v);
+                assert_eq!(out[k].to_bits(), want.to_bits(), "at ({u}, {v})");
+            }
+            out
         }
+        let out: [f32; 8] = same(&map, &pts);
         assert!(out[0] > 0.0 && out[5] > 0.0, "inside points read the map");
+        let (us, vs) = (pts.map(|p| p.0), pts.map(|p| p.1));
         let mut out = [1.0f32; 8];
         ScoreMap::empty().sample_n(&us, &vs, &mut out);
         assert_eq!(out, [0.0; 8]);
@@ -929,17 +932,7 @@ mod tests {
             }
         }
         for chunk in grid.chunks_exact(16) {
-            let us: [f32; 16] = std::array::from_fn(|k| chunk[k].0);
-            let vs: [f32; 16] = std::array::from_fn(|k| chunk[k].1);
-            let mut out = [f32::NAN; 16];
-            map.sample_n(&us, &vs, &mut out);
-            for (k, &(u, v)) in chunk.iter().enumerate() {
-                assert_eq!(
-                    out[k].to_bits(),
-                    map.sample(u, v).to_bits(),
-                    "at ({u}, {v})"
-                );
-            }
+            let _: [f32; 16] = same(&map, chunk);
         }
     }
 
