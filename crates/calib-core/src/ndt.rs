@@ -50,7 +50,17 @@ struct VoxelTable {
     slots: Vec<Slot>,
     used: Vec<u32>,
     mask: usize,
+    bits: u32,
     inv_res: f32,
+}
+
+/// Where `key`'s probe sequence starts in a table of 2^`bits` slots: the top bits of a Fibonacci
+/// product, which every key bit reaches. Its bits from 20 up, in a table of 2¹⁷, are reached by
+/// no bit of the x coordinate (key bits 42 on): keys differing in x alone would start at one slot
+/// and probe each other's. Lookups compare whole keys, so the hash decides speed, not results.
+#[inline]
+fn start_slot(key: u64, bits: u32) -> usize {
+    (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> (64 - bits)) as usize
 }
 
 impl VoxelTable {
@@ -61,6 +71,7 @@ impl VoxelTable {
             slots: vec![Slot::default(); n],
             used: Vec::with_capacity(n / 2),
             mask: n - 1,
+            bits: capacity_pow2,
             inv_res: 1.0 / res,
         }
     }
@@ -101,14 +112,9 @@ impl VoxelTable {
         (f(c[0]) << 42) | (f(c[1]) << 21) | f(c[2])
     }
 
-    #[inline]
-    fn hash(key: u64) -> usize {
-        (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 20) as usize
-    }
-
-    #[inline]
+    #[cfg(test)]
     fn find(&self, key: u64) -> Option<usize> {
-        let mut i = Self::hash(key) & self.mask;
+        let mut i = start_slot(key, self.bits);
         loop {
             let k = self.keys[i];
             if k == key {
@@ -123,7 +129,7 @@ impl VoxelTable {
 
     /// The slot of `key`, inserted empty when new; `None` when the table is full.
     fn slot(&mut self, key: u64) -> Option<&mut Slot> {
-        let mut i = Self::hash(key) & self.mask;
+        let mut i = start_slot(key, self.bits);
         loop {
             let k = self.keys[i];
             if k == key {
@@ -304,10 +310,12 @@ const NO_CELL: u32 = u32::MAX;
 /// One resolution of the target: voxel moments and the cells derived from them.
 struct TargetGrid {
     table: VoxelTable,
-    /// Per table slot, the index of its cell in `cells`: the registration looks up 7 cells per
-    /// point and iteration, and a dense array of the few thousand cells stays in cache where one
-    /// cell per slot (2¹⁷ of them, 13 MB) did not.
-    cell_of: Vec<u32>,
+    /// The cells' keys and their indices in `cells`, open-addressed in the first `index_len`
+    /// entries (a power of two, at least twice the cells): the registration looks up 7 cells per
+    /// point and iteration, and this index of the few thousand cells stays in cache where the
+    /// voxel table's 2¹⁷ keys (1 MB) did not.
+    index: Vec<(u64, u32)>,
+    index_len: usize,
     cells: Vec<Cell>,
     res: f32,
 }
@@ -318,7 +326,9 @@ impl TargetGrid {
         let n = table.keys.len();
         TargetGrid {
             table,
-            cell_of: vec![NO_CELL; n],
+            // The table holds at most n / 2 voxels, so at most that many cells.
+            index: vec![(EMPTY, NO_CELL); n],
+            index_len: 16,
             cells: Vec::with_capacity(n / 2),
             res,
         }
@@ -327,9 +337,6 @@ impl TargetGrid {
     /// Build the cells from the moments of `base`'s voxels, `ratio` of which make one cell along
     /// each axis (the voxels nest in the cells, so this is the moments of the points themselves).
     fn build(&mut self, base: &VoxelTable, ratio: i64, min_points: u32) {
-        for &u in &self.table.used {
-            self.cell_of[u as usize] = NO_CELL;
-        }
         self.cells.clear();
         self.table.clear();
         for &u in &base.used {
@@ -364,8 +371,43 @@ impl TargetGrid {
             let lam = eig.eigenvalues.map(|l| 1.0 / l.max(floor));
             let info =
                 eig.eigenvectors * Matrix3::from_diagonal(&lam) * eig.eigenvectors.transpose();
-            self.cell_of[u as usize] = self.cells.len() as u32;
             self.cells.push(Cell { mean, info });
+        }
+        self.index[..self.index_len].fill((EMPTY, NO_CELL));
+        // At most half full, so that probes stay short.
+        self.index_len = (2 * self.cells.len())
+            .next_power_of_two()
+            .clamp(16, self.index.len());
+        let mask = self.index_len - 1;
+        let mut c = 0u32;
+        for &u in &self.table.used {
+            if self.table.slots[u as usize].count < min_points {
+                continue;
+            }
+            let key = self.table.keys[u as usize];
+            let mut i = start_slot(key, self.index_len.trailing_zeros());
+            while self.index[i].0 != EMPTY {
+                i = (i + 1) & mask;
+            }
+            self.index[i] = (key, c);
+            c += 1;
+        }
+    }
+
+    /// The cell whose key is `key`, if any.
+    #[inline]
+    fn cell(&self, key: u64) -> Option<&Cell> {
+        let mask = self.index_len - 1;
+        let mut i = start_slot(key, self.index_len.trailing_zeros());
+        loop {
+            let (k, c) = self.index[i];
+            if k == key {
+                return Some(&self.cells[c as usize]);
+            }
+            if k == EMPTY {
+                return None;
+            }
+            i = (i + 1) & mask;
         }
     }
 }
@@ -563,14 +605,9 @@ fn normal_chunk(grid: &TargetGrid, t: &Pose, points: &[[f32; 3]]) -> Normal {
             let Some(key) = grid.table.key_of(probe) else {
                 continue;
             };
-            let Some(i) = grid.table.find(key) else {
+            let Some(cell) = grid.cell(key) else {
                 continue;
             };
-            let c = grid.cell_of[i];
-            if c == NO_CELL {
-                continue;
-            }
-            let cell = &grid.cells[c as usize];
             let r = q.coords - cell.mean;
             let m2 = r.dot(&(cell.info * r));
             if best.as_ref().is_none_or(|b| m2 < b.0) {
@@ -781,6 +818,67 @@ mod tests {
                     for k in 0..6 {
                         assert!((a.sq[k] - b.sq[k]).abs() < 1e-6 * a.sq[k].abs().max(1.0));
                     }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_cell_index_holds_the_cells_and_nothing_else_after_a_rebuild_too() {
+        let points = scene();
+        // A second scan, moved 3 m: most of its cells are new, and the first scan's must go.
+        let moved: Vec<[f32; 4]> = points
+            .iter()
+            .map(|p| [p[0] + 3.0, p[1], p[2], p[3]])
+            .collect();
+        let mut ndt = Ndt::new(NdtConfig::default());
+        let mut before: [Vec<u64>; 2] = Default::default();
+        for scan in [&points, &moved, &points] {
+            ndt.set_target(scan);
+            let min_points = ndt.cfg.min_points_per_cell;
+            for (level, before) in ndt.levels.iter().zip(before.iter_mut()) {
+                // The last scan's cells that this one lacks are gone from the index.
+                let gone = before.iter().filter(|&&k| {
+                    level
+                        .table
+                        .find(k)
+                        .is_none_or(|i| level.table.slots[i].count < min_points)
+                });
+                assert!(gone.clone().count() > 0 || before.is_empty());
+                for &k in gone {
+                    assert!(
+                        level.cell(k).is_none(),
+                        "stale cell {:?}",
+                        VoxelTable::coords(k)
+                    );
+                }
+                before.clear();
+                let mut cells = 0;
+                for &u in &level.table.used {
+                    let (key, s) = (level.table.keys[u as usize], &level.table.slots[u as usize]);
+                    let found = level.cell(key);
+                    assert_eq!(
+                        found.is_some(),
+                        s.count >= min_points,
+                        "voxel {:?}",
+                        VoxelTable::coords(key)
+                    );
+                    if let Some(cell) = found {
+                        cells += 1;
+                        before.push(key);
+                        let c = s.count as f64;
+                        assert_eq!(
+                            cell.mean,
+                            Vector3::new(s.sum[0] / c, s.sum[1] / c, s.sum[2] / c)
+                        );
+                    }
+                }
+                assert_eq!(cells, level.cells.len());
+                assert!(cells > 20, "the scene makes cells");
+                // Keys of voxels the scan does not touch: around the sensor's far corner.
+                for x in 900..910 {
+                    let key = VoxelTable::key_of_coords([x, -x, 7]);
+                    assert!(level.cell(key).is_none());
                 }
             }
         }
