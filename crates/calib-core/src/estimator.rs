@@ -420,6 +420,8 @@ impl EstimatorConfig {
             "ndt_resolution_m" => self.ndt.resolution_m = v as f32,
             "ndt_voxel_m" => self.ndt.source_voxel_m = v as f32,
             "ndt_max_iterations" => self.ndt.max_iterations = v as usize,
+            "ndt_epsilon" => self.ndt.epsilon = v,
+            "ndt_coarse_epsilon" => self.ndt.coarse_epsilon = v,
             "sweep_clockwise" => {
                 self.lidar.sweep = if v != 0.0 {
                     crate::lidar_features::Sweep::Clockwise

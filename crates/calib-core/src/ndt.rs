@@ -203,8 +203,13 @@ pub struct NdtConfig {
     /// Points farther than this are not registered (sparse, and the far field carries little).
     pub max_range_m: f32,
     pub max_iterations: usize,
-    /// Stop when the update is smaller than this (radians / metres).
+    /// Stop when the update is smaller than this (radians / metres): 10⁻⁵ is 0.0006° and
+    /// 0.01 mm, far below what the de-skew and the local map resolve.
     pub epsilon: f64,
+    /// The coarse level stops when its update is smaller than this: the fine level's first step
+    /// is 3–20 mm on KITTI, so converging the coarse cells further is work the fine level
+    /// undoes.
+    pub coarse_epsilon: f64,
     /// Cells with fewer points have no reliable covariance.
     pub min_points_per_cell: u32,
     /// Registration fails when fewer source points than this share find a matching cell.
@@ -222,7 +227,8 @@ impl Default for NdtConfig {
             source_voxel_m: 1.0,
             max_range_m: 60.0,
             max_iterations: 30,
-            epsilon: 1e-6,
+            epsilon: 1e-5,
+            coarse_epsilon: 1e-3,
             min_points_per_cell: 5,
             min_match_ratio: 0.3,
             ground_band_m: 0.3,
@@ -529,10 +535,10 @@ impl Ndt {
         let mut ratio = 0.0;
         for level in 0..2 {
             converged = false;
-            let budget = if level == 0 {
-                self.cfg.max_iterations / 3
+            let (budget, epsilon) = if level == 0 {
+                (self.cfg.max_iterations / 3, self.cfg.coarse_epsilon)
             } else {
-                self.cfg.max_iterations
+                (self.cfg.max_iterations, self.cfg.epsilon)
             };
             for _ in 0..budget {
                 iterations += 1;
@@ -549,7 +555,7 @@ impl Ndt {
                     .max(1.0);
                 let step = step / scale;
                 t = delta_pose(&Delta::from(step)) * t;
-                if step.norm() < self.cfg.epsilon {
+                if step.norm() < epsilon {
                     converged = true;
                     break;
                 }
