@@ -124,12 +124,15 @@ impl Default for ImageConfig {
     }
 }
 
-/// A score map: one f32 per pixel in `[0, 1]`, 1 on a line.
+/// A score map: one value per pixel in `[0, 1]`, 1 on a line, stored as 16-bit fixed point
+/// (`q / 65535`). Half the bytes of f32: the search's lookups are reads from maps larger than
+/// the cache (the refinement's 18 frames of thin maps were 67 MB as f32), and a frame's maps
+/// are most of the daemon's memory.
 #[derive(Clone, Debug)]
 pub struct ScoreMap {
     pub width: usize,
     pub height: usize,
-    pub data: Vec<f32>,
+    data: Vec<u16>,
     /// `width − 1` and `height − 1` as floats: a lookup's whole bounds test, in the float domain.
     last_u: f32,
     last_v: f32,
@@ -140,7 +143,7 @@ impl ScoreMap {
         ScoreMap {
             width,
             height,
-            data: vec![0.0; width * height],
+            data: vec![0; width * height],
             last_u: width as f32 - 1.0,
             last_v: height as f32 - 1.0,
         }
@@ -160,6 +163,16 @@ impl ScoreMap {
 
     pub fn is_empty(&self) -> bool {
         self.data.is_empty()
+    }
+
+    /// The stored value of pixel `i` (row-major).
+    pub fn get(&self, i: usize) -> f32 {
+        self.data[i] as f32 * UNIT
+    }
+
+    /// Set pixel `i` (row-major) to `v`, clamped to `[0, 1]` and rounded to the storage's step.
+    pub fn set(&mut self, i: usize, v: f32) {
+        self.data[i] = quantize(v);
     }
 
     /// [`ScoreMap::sample`] at `N` points at once, into `out`: all the corner reads first, then
@@ -202,17 +215,17 @@ impl ScoreMap {
             inside[k] = ok;
         }
         let d = &self.data;
-        let mut c = [[0.0f32; 4]; N];
+        let mut c = [[0u16; 4]; N];
         for k in 0..N {
             let i = idx[k];
             c[k] = [d[i], d[i + 1], d[i + self.width], d[i + self.width + 1]];
         }
         for k in 0..N {
-            let [a, b, e, f] = c[k];
+            let [a, b, e, f] = c[k].map(|q| q as f32);
             let top = a + fx[k] * (b - a);
             let bot = e + fx[k] * (f - e);
             out[k] = if inside[k] {
-                top + fy[k] * (bot - top)
+                (top + fy[k] * (bot - top)) * UNIT
             } else {
                 0.0
             };
@@ -233,11 +246,25 @@ impl ScoreMap {
         let fx = u - x0 as f32;
         let fy = v - y0 as f32;
         let i = y0 as usize * self.width + x0 as usize;
-        let d = &self.data;
-        let top = d[i] + fx * (d[i + 1] - d[i]);
-        let bot = d[i + self.width] + fx * (d[i + self.width + 1] - d[i + self.width]);
-        top + fy * (bot - top)
+        let d = |i: usize| self.data[i] as f32;
+        let top = d(i) + fx * (d(i + 1) - d(i));
+        let bot = d(i + self.width) + fx * (d(i + self.width + 1) - d(i + self.width));
+        (top + fy * (bot - top)) * UNIT
     }
+}
+
+/// The value of one step of a map's storage.
+const UNIT: f32 = 1.0 / 65535.0;
+
+/// A map value as stored: clamped to `[0, 1]`, rounded to the nearest step.
+#[inline(always)]
+#[allow(clippy::manual_clamp)] // `clamp` keeps a NaN, which the bit trick below would turn into garbage
+fn quantize(v: f32) -> u16 {
+    // NaN goes to 0 (`max` returns the other operand). Rounded through the mantissa: added to
+    // 2²³, an x in [0, 65535] is rounded to an integer that sits in the low bits. The compiler
+    // issues this 8 pixels at a time; the saturating `as u16` it issued one pixel at a time.
+    let x = v.max(0.0).min(1.0) * 65535.0;
+    ((x + 8_388_608.0).to_bits() - 0x4b00_0000) as u16
 }
 
 /// Which LiDAR cloud a map serves.
@@ -314,6 +341,10 @@ struct ClassScratch {
     env_out: Vec<f32>,
     box_tmp: Vec<f32>,
     box_inv_w: Vec<f32>,
+    /// The coarse and the fine map before they are stored, and one row after the local mean is
+    /// subtracted.
+    map_f32: [Vec<f32>; 2],
+    row_out: Vec<f32>,
 }
 
 impl ClassScratch {
@@ -327,6 +358,8 @@ impl ClassScratch {
             env_out: vec![0.0; n],
             box_tmp: vec![0.0; w * h],
             box_inv_w: vec![0.0; w],
+            map_f32: [vec![0.0; w * h], vec![0.0; w * h]],
+            row_out: vec![0.0; w],
         }
     }
 }
@@ -645,15 +678,11 @@ fn class_maps(
     distance_transform(lines, dist2, scratch, w, height, row_start);
     let top = row_start * w;
     let rows = height - row_start;
-    coarse.data[..top].fill(0.0);
-    fine.data[..top].fill(0.0);
-    let cells = coarse.data[top..]
-        .iter_mut()
-        .zip(fine.data[top..].iter_mut())
-        .zip(&dist2[top..]);
+    let [work_c, work_f] = &mut scratch.map_f32;
+    let (work_c, work_f) = (&mut work_c[top..height * w], &mut work_f[top..height * w]);
     // Through i32, not usize: one conversion instruction instead of a branchy sequence (2³¹ and
     // beyond saturate, past the table like the usize did).
-    for ((c, f), &d2) in cells {
+    for ((c, f), &d2) in work_c.iter_mut().zip(work_f.iter_mut()).zip(&dist2[top..]) {
         let k = d2 as i32 as usize;
         (*c, *f) = if k < coarse_lut.len() {
             (coarse_lut[k], fine_lut[k])
@@ -661,15 +690,23 @@ fn class_maps(
             (0.0, 0.0)
         };
     }
-    for (map, r) in [(&mut coarse.data, radii[0]), (&mut fine.data, radii[1])] {
+    for (map, work, r) in [(coarse, work_c, radii[0]), (fine, work_f, radii[1])] {
+        map.data[..top].fill(0);
+        let out = &mut map.data[top..];
         subtract_local_mean(
             &mut scratch.box_tmp,
             &mut scratch.col_buf,
             &mut scratch.box_inv_w,
+            &mut scratch.row_out,
             w,
             rows,
-            &mut map[top..],
+            work,
             r,
+            |y, row| {
+                for (q, &v) in out[y * w..(y + 1) * w].iter_mut().zip(row) {
+                    *q = quantize(v);
+                }
+            },
         );
     }
 }
@@ -727,19 +764,29 @@ fn distance_transform(
     }
 }
 
-/// `map ← max(0, map − box_mean_r(map))` over a `w × h` map, the box clipped at the borders: a
-/// running sum along each row into `tmp`, then one down the columns, kept in `col` (exact box means
-/// up to f32 rounding, O(pixels), row-major and vectorisable). `inv_w` is scratch of `w`.
+/// `max(0, map − box_mean_r(map))` over a `w × h` map, the box clipped at the borders, handed to
+/// `emit` row by row (`emit(y, row)`): a running sum along each row into `tmp`, then one down the
+/// columns, kept in `col` (exact box means up to f32 rounding, O(pixels), row-major and
+/// vectorisable). `inv_w` and `row` are scratch of `w`.
+#[allow(clippy::too_many_arguments)]
 fn subtract_local_mean(
     tmp: &mut [f32],
     col: &mut [f32],
     inv_w: &mut [f32],
+    row: &mut [f32],
     w: usize,
     h: usize,
-    map: &mut [f32],
+    map: &[f32],
     r: usize,
+    mut emit: impl FnMut(usize, &[f32]),
 ) {
-    if r == 0 || w == 0 || h == 0 {
+    if w == 0 || h == 0 {
+        return;
+    }
+    if r == 0 {
+        for y in 0..h {
+            emit(y, &map[y * w..(y + 1) * w]);
+        }
         return;
     }
     // The running sum along a row is one chain of dependent additions; four rows at a time, the
@@ -791,12 +838,13 @@ fn subtract_local_mean(
         }
         let inv_h = 1.0 / ((y + r + 1).min(h) - y.saturating_sub(r)) as f32;
         let cells = map[y * w..(y + 1) * w]
-            .iter_mut()
+            .iter()
             .zip(col.iter())
             .zip(inv_w.iter());
-        for ((v, &c), &iw) in cells {
-            *v = (*v - c * iw * inv_h).max(0.0);
+        for (o, ((&v, &c), &iw)) in row[..w].iter_mut().zip(cells) {
+            *o = (v - c * iw * inv_h).max(0.0);
         }
+        emit(y, &row[..w]);
     }
 }
 
@@ -888,10 +936,37 @@ mod tests {
     use super::*;
 
     #[test]
+    fn stored_values_round_to_the_nearest_step_and_clamp() {
+        let mut map = ScoreMap::new(4, 1);
+        for (v, want) in [
+            (0.0, 0),
+            (1.0, 65535),
+            (-0.3, 0),
+            (7.0, 65535),
+            (f32::NAN, 0),
+        ] {
+            map.set(0, v);
+            assert_eq!(map.data[0], want, "{v}");
+        }
+        // Every step and the points half-way between neighbouring steps' centres.
+        for q in 0..=65535u32 {
+            for off in [-0.49f32, 0.0, 0.49] {
+                let v = (q as f32 + off) / 65535.0;
+                if !(0.0..=1.0).contains(&v) {
+                    continue;
+                }
+                map.set(1, v);
+                assert_eq!(map.data[1] as u32, q, "{v}");
+                assert!((map.get(1) - v).abs() <= 0.5 / 65535.0 + 1e-7, "{v}");
+            }
+        }
+    }
+
+    #[test]
     fn sample_n_equals_sample_inside_outside_and_on_the_border() {
         let mut map = ScoreMap::new(7, 5);
-        for (i, v) in map.data.iter_mut().enumerate() {
-            *v = (i as f32 * 0.37).sin().abs();
+        for i in 0..7 * 5 {
+            map.set(i, (i as f32 * 0.37).sin().abs());
         }
         let pts = [
             (0.5, 0.25),
@@ -1002,9 +1077,11 @@ mod tests {
         let map: Vec<f32> = (0..w * h)
             .map(|i| ((i * 7919) % 101) as f32 / 100.0)
             .collect();
-        let mut got = map.clone();
+        let mut got = vec![f32::NAN; w * h];
         let (mut tmp, mut col, mut inv) = (vec![0.0; w * h], vec![0.0; w], vec![0.0; w]);
-        subtract_local_mean(&mut tmp, &mut col, &mut inv, w, h, &mut got, r);
+        let mut row = vec![0.0; w];
+        let emit = |y: usize, r: &[f32]| got[y * w..(y + 1) * w].copy_from_slice(r);
+        subtract_local_mean(&mut tmp, &mut col, &mut inv, &mut row, w, h, &map, r, emit);
         for y in 0..h {
             for x in 0..w {
                 let (y0, y1) = (y.saturating_sub(r), (y + r + 1).min(h));

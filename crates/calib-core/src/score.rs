@@ -274,8 +274,8 @@ mod tests {
             for x in 0..100 {
                 let d = (x as f32 - 50.0).abs();
                 for c in [HORIZONTAL, VERTICAL] {
-                    f.maps.fine[c].data[y * 100 + x] = (-d * d / 8.0).exp();
-                    f.maps.coarse[c].data[y * 100 + x] = (-d / 10.0).exp();
+                    f.maps.fine[c].set(y * 100 + x, (-d * d / 8.0).exp());
+                    f.maps.coarse[c].set(y * 100 + x, (-d / 10.0).exp());
                 }
             }
         }

@@ -681,6 +681,7 @@ fn quad_features(o: &[i8; 6]) -> [f64; 28] {
 mod tests {
     use super::*;
     use crate::geometry::Delta;
+    use crate::image_features::ScoreMap;
 
     /// A 200 × 200 image with a horizontal line at v = 100 (the horizontal cloud's maps) and a vertical
     /// line at u = 100 (the vertical cloud's); LiDAR points on both, at 10 m, in the camera frame.
@@ -695,18 +696,18 @@ mod tests {
         };
         let mut f = WindowFrame::new(200, 200, 256);
         let n = 200 * 200;
-        let map = |d: &dyn Fn(usize) -> f32, g: &dyn Fn(f32) -> f32| -> Vec<f32> {
-            (0..n).map(|i| g(d(i))).collect()
+        let fill = |m: &mut ScoreMap, d: &dyn Fn(usize) -> f32, g: &dyn Fn(f32) -> f32| {
+            (0..n).for_each(|i| m.set(i, g(d(i))))
         };
         let across_h = |i: usize| ((i / 200) as f32 - 100.0).abs();
         let across_v = |i: usize| ((i % 200) as f32 - 100.0).abs();
         let fine = |d: f32| (-d * d / 8.0).exp();
         let coarse = |d: f32| (-d / 12.0).exp();
         use crate::image_features::{HORIZONTAL, VERTICAL};
-        f.maps.fine[HORIZONTAL].data = map(&across_h, &fine);
-        f.maps.fine[VERTICAL].data = map(&across_v, &fine);
-        f.maps.coarse[HORIZONTAL].data = map(&across_h, &coarse);
-        f.maps.coarse[VERTICAL].data = map(&across_v, &coarse);
+        fill(&mut f.maps.fine[HORIZONTAL], &across_h, &fine);
+        fill(&mut f.maps.fine[VERTICAL], &across_v, &fine);
+        fill(&mut f.maps.coarse[HORIZONTAL], &across_h, &coarse);
+        fill(&mut f.maps.coarse[VERTICAL], &across_v, &coarse);
         for i in 0..40 {
             let s = (i as f32 - 20.0) * 0.08;
             f.horizontal.push([s, 0.0, 10.0]);

@@ -256,8 +256,8 @@ mod tests {
             for c in 0..w {
                 let dv = near(c as f64, &cols);
                 let dh = near(r as f64, &rows);
-                f.maps.fine[VERTICAL].data[r * w + c] = (-dv * dv / 8.0).exp() as f32;
-                f.maps.fine[HORIZONTAL].data[r * w + c] = (-dh * dh / 8.0).exp() as f32;
+                f.maps.fine[VERTICAL].set(r * w + c, (-dv * dv / 8.0).exp() as f32);
+                f.maps.fine[HORIZONTAL].set(r * w + c, (-dh * dh / 8.0).exp() as f32);
             }
         }
         let every = j % 3 + 1;
