@@ -5,9 +5,10 @@
 //! Same decisions as `lsdetect` 0.4.0 (which this replaced; `tests/lsd_matches_lsdetect.rs` compares
 //! the two on KITTI and synthetic frames): Gaussian pre-blur and subsampling by truncation, 2×2
 //! gradient, 1,024-bin pseudo-ordering, region growing on the running mean direction, rectangle
-//! refinement and the NFA test with its five rectangle variants. What is faster: the blur is computed
-//! only at the sampled pixels, square roots replace `hypot`, and the NFA's pixel count visits only
-//! the pixels of each row inside the rectangle instead of its whole bounding box.
+//! refinement and the NFA test with its five rectangle variants. What is faster: the vertical blur
+//! is computed only at the sampled rows and columns, square roots replace `hypot`, and the NFA's
+//! pixel count visits only the pixels of each row inside the rectangle instead of its whole
+//! bounding box.
 
 use std::f64::consts::PI;
 
@@ -126,6 +127,8 @@ pub struct LineDetector {
     cols: Vec<usize>,
     /// Horizontally blurred input at the sampled columns (all input rows).
     hblur: Vec<f32>,
+    /// One input row blurred at every column whose taps lie inside it.
+    row_blur: Vec<f32>,
     small: Vec<f32>,
     /// Gradient field and used flags with a one-pixel border of used pixels, so that region growing
     /// visits neighbours by fixed offsets without bounds checks.
@@ -166,6 +169,7 @@ impl LineDetector {
             radius,
             cols: vec![0; sw],
             hblur: vec![0.0; sw * max_height],
+            row_blur: vec![0.0; max_width],
             small: vec![0.0; cells],
             field: vec![Grad::default(); padded],
             used: vec![true; padded],
@@ -270,7 +274,7 @@ impl LineDetector {
     }
 
     /// Blur and subsample by truncation (working pixel `x` reads input pixel `floor(x / scale)`) into
-    /// `small`; the blur is evaluated only where it is sampled. Returns the working size.
+    /// `small`; the vertical blur is evaluated only where it is sampled. Returns the working size.
     fn downscale(&mut self, image: &[u8], width: usize, height: usize) -> (usize, usize) {
         let (sw, sh) = working_size(width, height, self.scale);
         let r = self.radius;
@@ -284,26 +288,48 @@ impl LineDetector {
             *c = ((x as f64 / self.scale) as usize).min(width - 1);
         }
         let kernel = &self.kernel;
+        // Columns whose taps all lie inside the row: the sampled columns grow with x, so they are
+        // a contiguous run `inner`, and the border columns before and after it clamp their taps.
+        let cols = &self.cols[..sw];
+        let lo = cols.partition_point(|&sx| sx < r);
+        let hi = cols.partition_point(|&sx| sx + r < width).max(lo);
+        let clamped = |row: &[u8], sx: usize| -> f32 {
+            kernel
+                .iter()
+                .enumerate()
+                .map(|(i, &k)| {
+                    let c = (sx + i).saturating_sub(r).min(width - 1);
+                    row[c] as f32 * k
+                })
+                .sum()
+        };
+        // Every inner input column of a row, tap by tap: each column's sum is still added in tap
+        // order (the same sums bit for bit; `sum` starts from −0.0, which adding the first
+        // product leaves exactly that product), but over contiguous columns the compiler issues 8
+        // at a time, where the sampled columns' sums, column by column, waited on every addition.
+        // A quarter of the columns is not sampled at scale 0.8; it is still 3× less time.
+        let full = &mut self.row_blur[..width];
         for y in 0..height {
             let row = &image[y * width..(y + 1) * width];
             let out = &mut self.hblur[y * sw..(y + 1) * sw];
-            for (o, &sx) in out.iter_mut().zip(&self.cols[..sw]) {
-                *o = if sx >= r && sx + r < width {
-                    row[sx - r..=sx + r]
-                        .iter()
-                        .zip(kernel)
-                        .map(|(&v, &k)| v as f32 * k)
-                        .sum()
-                } else {
-                    kernel
-                        .iter()
-                        .enumerate()
-                        .map(|(i, &k)| {
-                            let c = (sx + i).saturating_sub(r).min(width - 1);
-                            row[c] as f32 * k
-                        })
-                        .sum()
-                };
+            for x in (0..lo).chain(hi..sw) {
+                out[x] = clamped(row, cols[x]);
+            }
+            if lo == hi {
+                continue;
+            }
+            let n = width - 2 * r;
+            let inner = &mut full[r..width - r];
+            for (o, &v) in inner.iter_mut().zip(&row[..n]) {
+                *o = v as f32 * kernel[0];
+            }
+            for (i, &k) in kernel.iter().enumerate().skip(1) {
+                for (o, &v) in inner.iter_mut().zip(&row[i..i + n]) {
+                    *o += v as f32 * k;
+                }
+            }
+            for (o, &sx) in out[lo..hi].iter_mut().zip(&cols[lo..hi]) {
+                *o = full[sx];
             }
         }
         for yi in 0..sh {
@@ -365,7 +391,10 @@ impl LineDetector {
         if max <= rho {
             return;
         }
-        let bin_of = |n: f32| (((n / max) * (NORM_BINS as f32 - 1.0)) as usize).min(NORM_BINS - 1);
+        // Through i32: one conversion instruction where `as usize` is a branchy sequence (the
+        // value lies in [0, 1023], where the two agree).
+        let bin_of =
+            |n: f32| (((n / max) * (NORM_BINS as f32 - 1.0)) as i32 as usize).min(NORM_BINS - 1);
         let next = &mut self.bin_next;
         next.fill(0);
         let mut strong = 0;
@@ -819,6 +848,43 @@ mod tests {
             }
         }
         img
+    }
+
+    #[test]
+    fn the_blur_equals_each_sampled_columns_sum_in_tap_order() {
+        let mut s = 5u32;
+        let mut next = || {
+            s = s.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+            (s >> 16) as u8
+        };
+        // Widths below, at and past the kernel's span (7 taps at scale 0.8), and a typical one.
+        for (w, h) in [(3, 3), (6, 4), (7, 5), (8, 5), (61, 9), (1242, 4)] {
+            let img: Vec<u8> = (0..w * h).map(|_| next()).collect();
+            let mut d = LineDetector::new(w, h, 0.8);
+            let (sw, sh) = d.downscale(&img, w, h);
+            let r = d.radius;
+            // The blur as one sum per sampled pixel, tap by tap, taps clamped to the image.
+            let at = |x: usize, y: usize| img[y.min(h - 1) * w + x.min(w - 1)] as f32;
+            for yi in 0..sh {
+                let sy = ((yi as f64 / 0.8) as usize).min(h - 1);
+                for xi in 0..sw {
+                    let sx = ((xi as f64 / 0.8) as usize).min(w - 1);
+                    let hb = |y: usize| -> f32 {
+                        d.kernel
+                            .iter()
+                            .enumerate()
+                            .map(|(i, &k)| at((sx + i).saturating_sub(r), y) * k)
+                            .sum()
+                    };
+                    let mut want = 0.0f32;
+                    for (i, &k) in d.kernel.iter().enumerate() {
+                        want += k * hb((sy + i).saturating_sub(r));
+                    }
+                    let got = d.small[yi * sw + xi];
+                    assert_eq!(got.to_bits(), want.to_bits(), "{w}x{h} at ({xi}, {yi})");
+                }
+            }
+        }
     }
 
     #[test]
