@@ -126,8 +126,8 @@ impl Default for ImageConfig {
 
 /// A score map: one value per pixel in `[0, 1]`, 1 on a line, stored as 16-bit fixed point
 /// (`q / 65535`). Half the bytes of f32: the search's lookups are reads from maps larger than
-/// the cache (the refinement's 18 frames of thin maps were 67 MB as f32), and a frame's maps
-/// are most of the daemon's memory.
+/// the cache (the refinement's 18 frames of thin maps were 67 MB as f32, twice the L3), and the
+/// kept frames' maps were a third of the daemon's memory.
 #[derive(Clone, Debug)]
 pub struct ScoreMap {
     pub width: usize,
@@ -948,7 +948,7 @@ mod tests {
             map.set(0, v);
             assert_eq!(map.data[0], want, "{v}");
         }
-        // Every step and the points half-way between neighbouring steps' centres.
+        // Every step, and just inside half a step either side of it.
         for q in 0..=65535u32 {
             for off in [-0.49f32, 0.0, 0.49] {
                 let v = (q as f32 + off) / 65535.0;
