@@ -289,7 +289,7 @@ impl LineDetector {
         }
         let kernel = &self.kernel;
         // Columns whose taps all lie inside the row: the sampled columns grow with x, so they are
-        // a contiguous run `inner`, and the border columns before and after it clamp their taps.
+        // a contiguous run `lo..hi`, and the border columns before and after it clamp their taps.
         let cols = &self.cols[..sw];
         let lo = cols.partition_point(|&sx| sx < r);
         let hi = cols.partition_point(|&sx| sx + r < width).max(lo);
@@ -307,7 +307,8 @@ impl LineDetector {
         // order (the same sums bit for bit; `sum` starts from −0.0, which adding the first
         // product leaves exactly that product), but over contiguous columns the compiler issues 8
         // at a time, where the sampled columns' sums, column by column, waited on every addition.
-        // A quarter of the columns is not sampled at scale 0.8; it is still 3× less time.
+        // A fifth of the input columns is not sampled at scale 0.8 and is blurred anyway;
+        // `detect_band`'s own samples in `perf` still fell by a fifth.
         let full = &mut self.row_blur[..width];
         for y in 0..height {
             let row = &image[y * width..(y + 1) * width];

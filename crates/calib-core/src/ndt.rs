@@ -55,9 +55,10 @@ struct VoxelTable {
 }
 
 /// Where `key`'s probe sequence starts in a table of 2^`bits` slots: the top bits of a Fibonacci
-/// product, which every key bit reaches. Its bits from 20 up, in a table of 2¹⁷, are reached by
-/// no bit of the x coordinate (key bits 42 on): keys differing in x alone would start at one slot
-/// and probe each other's. Lookups compare whole keys, so the hash decides speed, not results.
+/// product, which every key bit reaches. Not its bits from 20 up: in a table of 2¹⁷ those are
+/// reached by no bit of the x coordinate (key bits 42 on), so keys differing in x alone would start
+/// at one slot and probe each other's. Lookups compare whole keys: the hash decides speed, not
+/// results.
 #[inline]
 fn start_slot(key: u64, bits: u32) -> usize {
     (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> (64 - bits)) as usize
@@ -881,7 +882,7 @@ mod tests {
                 }
                 assert_eq!(cells, level.cells.len());
                 assert!(cells > 20, "the scene makes cells");
-                // Keys of voxels the scan does not touch: around the sensor's far corner.
+                // Keys of cells about 2 km away, which the scan does not touch.
                 for x in 900..910 {
                     let key = VoxelTable::key_of_coords([x, -x, 7]);
                     assert!(level.cell(key).is_none());
