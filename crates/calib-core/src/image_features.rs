@@ -165,11 +165,6 @@ impl ScoreMap {
         self.data.is_empty()
     }
 
-    /// The stored value of pixel `i` (row-major).
-    pub fn get(&self, i: usize) -> f32 {
-        self.data[i] as f32 * UNIT
-    }
-
     /// Set pixel `i` (row-major) to `v`, clamped to `[0, 1]` and rounded to the storage's step.
     pub fn set(&mut self, i: usize, v: f32) {
         self.data[i] = quantize(v);
@@ -204,11 +199,10 @@ impl ScoreMap {
                 if r > x { r - 1.0 } else { r }
             };
             let (tu, tv) = (floor(u), floor(v));
-            let int = |t: f32| ((t + 8_388_608.0).to_bits() - 0x4b00_0000) as usize;
             fx[k] = u - tu;
             fy[k] = v - tv;
             idx[k] = if ok {
-                int(tv) * self.width + int(tu)
+                nearest_int(tv) as usize * self.width + nearest_int(tu) as usize
             } else {
                 0
             };
@@ -256,15 +250,21 @@ impl ScoreMap {
 /// The value of one step of a map's storage.
 const UNIT: f32 = 1.0 / 65535.0;
 
+/// The integer nearest `x`, for `0 ≤ x < 2²³`, through the mantissa: added to 2²³, `x` is rounded
+/// to an integer that sits in the low bits. The compiler issues this several lanes at a time,
+/// where a saturating `as` conversion is one value at a time, several instructions each.
+#[inline(always)]
+fn nearest_int(x: f32) -> u32 {
+    (x + 8_388_608.0).to_bits() - 0x4b00_0000
+}
+
 /// A map value as stored: clamped to `[0, 1]`, rounded to the nearest step.
 #[inline(always)]
 #[allow(clippy::manual_clamp)] // `clamp` keeps a NaN, which the bit trick below would turn into garbage
 fn quantize(v: f32) -> u16 {
-    // NaN goes to 0 (`max` returns the other operand). Rounded through the mantissa: added to
-    // 2²³, an x in [0, 65535] is rounded to an integer that sits in the low bits. The compiler
-    // issues this 8 pixels at a time; the saturating `as u16` it issued one pixel at a time.
-    let x = v.max(0.0).min(1.0) * 65535.0;
-    ((x + 8_388_608.0).to_bits() - 0x4b00_0000) as u16
+    // NaN goes to 0 (`max` returns the other operand); the compiler issues this 8 pixels at a
+    // time, the saturating `as u16` it issued one pixel at a time.
+    nearest_int(v.max(0.0).min(1.0) * 65535.0) as u16
 }
 
 /// Which LiDAR cloud a map serves.
@@ -957,7 +957,8 @@ mod tests {
                 }
                 map.set(1, v);
                 assert_eq!(map.data[1] as u32, q, "{v}");
-                assert!((map.get(1) - v).abs() <= 0.5 / 65535.0 + 1e-7, "{v}");
+                let stored = map.data[1] as f32 * UNIT;
+                assert!((stored - v).abs() <= 0.5 / 65535.0 + 1e-7, "{v}");
             }
         }
     }

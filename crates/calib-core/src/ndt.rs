@@ -189,6 +189,7 @@ impl VoxelTable {
 /// One NDT cell: mean and information matrix (inverse regularised covariance).
 #[derive(Clone, Copy)]
 struct Cell {
+    key: u64,
     mean: Vector3<f64>,
     info: Matrix3<f64>,
 }
@@ -378,7 +379,8 @@ impl TargetGrid {
             let lam = eig.eigenvalues.map(|l| 1.0 / l.max(floor));
             let info =
                 eig.eigenvectors * Matrix3::from_diagonal(&lam) * eig.eigenvectors.transpose();
-            self.cells.push(Cell { mean, info });
+            let key = self.table.keys[u as usize];
+            self.cells.push(Cell { key, mean, info });
         }
         self.index[..self.index_len].fill((EMPTY, NO_CELL));
         // At most half full, so that probes stay short.
@@ -386,18 +388,12 @@ impl TargetGrid {
             .next_power_of_two()
             .clamp(16, self.index.len());
         let mask = self.index_len - 1;
-        let mut c = 0u32;
-        for &u in &self.table.used {
-            if self.table.slots[u as usize].count < min_points {
-                continue;
-            }
-            let key = self.table.keys[u as usize];
-            let mut i = start_slot(key, self.index_len.trailing_zeros());
+        for (c, cell) in self.cells.iter().enumerate() {
+            let mut i = start_slot(cell.key, self.index_len.trailing_zeros());
             while self.index[i].0 != EMPTY {
                 i = (i + 1) & mask;
             }
-            self.index[i] = (key, c);
-            c += 1;
+            self.index[i] = (cell.key, c as u32);
         }
     }
 
