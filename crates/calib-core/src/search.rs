@@ -89,6 +89,10 @@ pub struct Searcher {
     /// Per candidate being evaluated, the scores that were not in the cache: entered into it once
     /// the parallel evaluation is done.
     fresh: Vec<Fresh>,
+    /// Per candidate being evaluated, its projection (`None`: not scored).
+    projs: Vec<Option<Projection>>,
+    /// The grid's scores while they are computed.
+    grid_scores: Vec<f64>,
 }
 
 /// A candidate's key and the per-frame scores computed for it, bit `j` of `mask` for frame `j`.
@@ -194,6 +198,8 @@ impl Searcher {
                 })
                 .collect(),
             fresh: vec![Fresh::NONE; MAX_CANDIDATES],
+            projs: vec![None; MAX_CANDIDATES],
+            grid_scores: vec![0.0; MAX_CANDIDATES],
         }
     }
 
@@ -237,37 +243,74 @@ impl Searcher {
         tables
     }
 
-    /// Window score of projection `p`, each frame's from its cache table when there; the scores
-    /// computed go to `fresh`. Summed in frame order as
+    /// Window scores of the candidates `projs` into `scores` (a `None` keeps its score), each
+    /// frame's from its cache table when there; the scores computed go to `fresh`. Frame by frame:
+    /// the chunk's candidates all read one frame's maps before the next frame's, so that the map
+    /// lines its points land on stay in the core's cache (one candidate at a time over the
+    /// refinement's 18 frames, each read the lines of all 18 frames' maps, megabytes, before the
+    /// next candidate read them again). Each candidate's frame scores are summed in frame order as
     /// [`Searcher::window_score`] does, so the result is the same bit for bit.
-    fn cached_window_score(
+    #[allow(clippy::too_many_arguments)]
+    fn score_chunk(
         frames: &[&WindowFrame],
         tables: &[Option<usize>; CACHED_FRAMES],
         cache: &[FrameCache],
-        p: &Projection,
+        projs: &[Option<Projection>],
         stage: Stage,
         alpha: f32,
-        fresh: &mut Fresh,
-    ) -> f64 {
-        let key = score_key(p, stage);
-        fresh.key = key;
-        fresh.mask = 0;
-        frames
-            .iter()
-            .enumerate()
-            .map(|(j, f)| {
-                let table = tables.get(j).copied().flatten();
-                if let Some(&v) = table.and_then(|t| cache[t].scores.get(&key)) {
-                    return v as f64;
-                }
-                let v = f.score(p, stage, alpha);
-                if table.is_some() {
-                    fresh.values[j] = v;
-                    fresh.mask |= 1u64 << j;
-                }
-                v as f64
-            })
-            .sum()
+        fresh: &mut [Fresh],
+        scores: &mut [f64],
+    ) {
+        // What `Iterator::sum` starts from, so that the running sums below are its sums.
+        let zero: f64 = std::iter::empty::<f64>().sum();
+        for ((p, fresh), s) in projs.iter().zip(fresh.iter_mut()).zip(scores.iter_mut()) {
+            fresh.mask = 0;
+            if let Some(p) = p {
+                fresh.key = score_key(p, stage);
+                *s = zero;
+            }
+        }
+        for (j, f) in frames.iter().enumerate() {
+            let table = tables.get(j).copied().flatten();
+            let live = projs.iter().zip(fresh.iter_mut()).zip(scores.iter_mut());
+            for ((p, fresh), s) in live {
+                let Some(p) = p else { continue };
+                let v = match table.and_then(|t| cache[t].scores.get(&fresh.key)) {
+                    Some(&v) => v,
+                    None => {
+                        let v = f.score(p, stage, alpha);
+                        if table.is_some() {
+                            fresh.values[j] = v;
+                            fresh.mask |= 1u64 << j;
+                        }
+                        v
+                    }
+                };
+                *s += v as f64;
+            }
+        }
+    }
+
+    /// [`Searcher::score_chunk`] over the pool: one chunk of candidates per thread.
+    #[allow(clippy::too_many_arguments)]
+    fn score_candidates(
+        frames: &[&WindowFrame],
+        tables: &[Option<usize>; CACHED_FRAMES],
+        cache: &[FrameCache],
+        projs: &[Option<Projection>],
+        stage: Stage,
+        alpha: f32,
+        fresh: &mut [Fresh],
+        scores: &mut [f64],
+    ) {
+        let chunk = projs.len().div_ceil(rayon::current_num_threads()).max(1);
+        projs
+            .par_chunks(chunk)
+            .zip(fresh.par_chunks_mut(chunk))
+            .zip(scores.par_chunks_mut(chunk))
+            .for_each(|((projs, fresh), scores)| {
+                Self::score_chunk(frames, tables, cache, projs, stage, alpha, fresh, scores)
+            });
     }
 
     /// Enter the fresh scores of candidates `range` into the cache.
@@ -296,17 +339,19 @@ impl Searcher {
         alpha: f32,
     ) -> f64 {
         let tables = self.cache_tables(frames);
-        let s = Self::cached_window_score(
+        let mut s = [0.0];
+        Self::score_chunk(
             frames,
             &tables,
             &self.cache,
-            &Projection::new(k, t),
+            &[Some(Projection::new(k, t))],
             stage,
             alpha,
-            &mut self.fresh[0],
+            &mut self.fresh[..1],
+            &mut s,
         );
         self.remember(&tables, 0..1);
-        s
+        s[0]
     }
 
     /// Scores of neighbours `range` of `center` into `self.scores[range]` (out-of-bounds ones get −∞).
@@ -334,26 +379,35 @@ impl Searcher {
         for (p, o) in poses.iter_mut().zip(offsets) {
             *p = perturb(center, &steps.delta(o));
         }
-        let poses = &self.poses[range.clone()];
-        let cache = &self.cache;
         // A zero translation step freezes translation: those neighbours duplicate rotation-only ones.
         let frozen = steps.trans == 0.0;
-        self.scores[range.clone()]
-            .par_iter_mut()
-            .zip(self.fresh[range.clone()].par_iter_mut())
-            .zip(poses.par_iter())
-            .zip(offsets.par_iter())
-            .for_each(|(((s, fresh), p), o)| {
-                fresh.mask = 0;
-                *s = if frozen && o[3..].iter().any(|&v| v != 0) {
-                    f64::NAN
-                } else if bounds.is_none_or(|b| b.contains(p)) {
-                    let p = Projection::new(k, p);
-                    Self::cached_window_score(frames, &tables, cache, &p, stage, alpha, fresh)
-                } else {
-                    f64::NEG_INFINITY
-                };
-            });
+        let projs = &mut self.projs[range.clone()];
+        let scores = &mut self.scores[range.clone()];
+        for (((proj, s), p), o) in projs
+            .iter_mut()
+            .zip(scores.iter_mut())
+            .zip(&*poses)
+            .zip(offsets)
+        {
+            *proj = None;
+            if frozen && o[3..].iter().any(|&v| v != 0) {
+                *s = f64::NAN;
+            } else if bounds.is_none_or(|b| b.contains(p)) {
+                *proj = Some(Projection::new(k, p));
+            } else {
+                *s = f64::NEG_INFINITY;
+            }
+        }
+        Self::score_candidates(
+            frames,
+            &tables,
+            &self.cache,
+            projs,
+            stage,
+            alpha,
+            &mut self.fresh[range.clone()],
+            scores,
+        );
         self.remember(&tables, range);
     }
 
@@ -486,16 +540,24 @@ impl Searcher {
             );
             grid.push((perturb(center, &d), f64::NEG_INFINITY));
         }
-        let cache = &self.cache;
-        grid.par_iter_mut()
-            .zip(self.fresh[..count].par_iter_mut())
-            .for_each(|((p, s), fresh)| {
-                fresh.mask = 0;
-                if bounds.contains(p) {
-                    let p = Projection::new(k, p);
-                    *s = Self::cached_window_score(frames, &tables, cache, &p, stage, alpha, fresh);
-                }
-            });
+        let (projs, scores) = (&mut self.projs[..count], &mut self.grid_scores[..count]);
+        for ((proj, s), (p, _)) in projs.iter_mut().zip(scores.iter_mut()).zip(grid.iter()) {
+            *s = f64::NEG_INFINITY;
+            *proj = bounds.contains(p).then(|| Projection::new(k, p));
+        }
+        Self::score_candidates(
+            frames,
+            &tables,
+            &self.cache,
+            projs,
+            stage,
+            alpha,
+            &mut self.fresh[..count],
+            scores,
+        );
+        for ((_, g), &s) in self.grid.iter_mut().zip(scores.iter()) {
+            *g = s;
+        }
         self.remember(&tables, 0..count);
         self.grid
             .iter()
