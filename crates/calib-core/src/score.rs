@@ -133,18 +133,28 @@ impl WindowFrame {
         );
         let (wh, wv) = self.cloud_factors(sh, sv, alpha as f64);
         let (mut gain, mut var) = (0.0f64, 0.0f64);
+        let (mut un, mut vn, mut uo, mut vo) =
+            ([0.0f32; CHUNK], [0.0; CHUNK], [0.0; CHUNK], [0.0; CHUNK]);
+        let (mut at_new, mut at_old) = ([0.0f32; CHUNK], [0.0f32; CHUNK]);
         for (cloud, map, w) in [
             (&self.horizontal, &maps[HORIZONTAL], wh),
             (&self.vertical, &maps[VERTICAL], wv),
         ] {
             let (mut s, mut s2) = (0.0f64, 0.0f64);
             let n = cloud.len();
-            for i in 0..n {
-                let p = [cloud.x[i], cloud.y[i], cloud.z[i]];
-                let d = cloud.w[i] as f64
-                    * (sample_point(map, new, p) - sample_point(map, old, p)) as f64;
-                s += d;
-                s2 += d * d;
+            // Both projections' lookups a chunk at a time, as `sum_cloud` does (the same values as
+            // one point at a time: `sample_n` is `sample`, and a point behind the camera gets 0
+            // either way), summed in point order.
+            for (((xs, ys), zs), ws) in chunks(cloud) {
+                project_chunk(new, xs, ys, zs, &mut un, &mut vn);
+                project_chunk(old, xs, ys, zs, &mut uo, &mut vo);
+                map.sample_n(&un, &vn, &mut at_new);
+                map.sample_n(&uo, &vo, &mut at_old);
+                for ((&a, &b), &w) in at_new.iter().zip(&at_old).zip(ws) {
+                    let d = w as f64 * (a - b) as f64;
+                    s += d;
+                    s2 += d * d;
+                }
             }
             if n > 1 {
                 let mean = s / n as f64;
@@ -200,22 +210,6 @@ fn for_each_projection(cloud: &PointsSoA, proj: &Projection, mut f: impl FnMut(u
     }
 }
 
-/// The map value under one point's projection (0 behind the camera).
-#[inline]
-fn sample_point(map: &ScoreMap, proj: &Projection, p: [f32; 3]) -> f32 {
-    let m = &proj.m;
-    let w = m[8] * p[0] + m[9] * p[1] + m[10] * p[2] + m[11];
-    if w > 0.1 {
-        let inv = 1.0 / w;
-        map.sample(
-            (m[0] * p[0] + m[1] * p[1] + m[2] * p[2] + m[3]) * inv,
-            (m[4] * p[0] + m[5] * p[1] + m[6] * p[2] + m[7]) * inv,
-        )
-    } else {
-        0.0
-    }
-}
-
 /// Σ M(π(T·p)) over a cloud; the hot loop of the search. The projections of a chunk of points are
 /// computed first, in a loop the compiler vectorises (the division included), then the chunk's map
 /// lookups ([`ScoreMap::sample_n`], reads before arithmetic), then the sum, in point order as a plain
@@ -224,34 +218,55 @@ fn sample_point(map: &ScoreMap, proj: &Projection, p: [f32; 3]) -> f32 {
 /// arithmetic, the search stage of `calib-update-bench` took p50 25–30 ms against 22–24 ms.
 #[inline]
 pub fn sum_cloud(map: &ScoreMap, cloud: &PointsSoA, proj: &Projection) -> f32 {
-    const CHUNK: usize = 16;
-    let m = &proj.m;
     let mut s = 0.0f32;
     let (mut us, mut vs, mut vals) = ([0.0f32; CHUNK], [0.0f32; CHUNK], [0.0f32; CHUNK]);
-    let chunks = cloud
-        .x
-        .chunks(CHUNK)
-        .zip(cloud.y.chunks(CHUNK))
-        .zip(cloud.z.chunks(CHUNK))
-        .zip(cloud.w.chunks(CHUNK));
-    for (((xs, ys), zs), ws) in chunks {
-        for ((((u, v), &x), &y), &z) in us.iter_mut().zip(vs.iter_mut()).zip(xs).zip(ys).zip(zs) {
-            let w = m[8] * x + m[9] * y + m[10] * z + m[11];
-            let inv = 1.0 / w;
-            // Behind or at the camera: no score (−1 is outside the map).
-            *u = if w > 0.1 {
-                (m[0] * x + m[1] * y + m[2] * z + m[3]) * inv
-            } else {
-                -1.0
-            };
-            *v = (m[4] * x + m[5] * y + m[6] * z + m[7]) * inv;
-        }
+    for (((xs, ys), zs), ws) in chunks(cloud) {
+        project_chunk(proj, xs, ys, zs, &mut us, &mut vs);
         map.sample_n(&us, &vs, &mut vals);
         for (&m, &w) in vals.iter().zip(ws) {
             s += w * m;
         }
     }
     s
+}
+
+/// Points projected and looked up together by [`sum_cloud`] and [`WindowFrame::paired_gain`].
+const CHUNK: usize = 16;
+
+type Chunk<'a> = (((&'a [f32], &'a [f32]), &'a [f32]), &'a [f32]);
+
+/// The cloud's coordinates and weights, [`CHUNK`] points at a time.
+fn chunks(cloud: &PointsSoA) -> impl Iterator<Item = Chunk<'_>> {
+    cloud
+        .x
+        .chunks(CHUNK)
+        .zip(cloud.y.chunks(CHUNK))
+        .zip(cloud.z.chunks(CHUNK))
+        .zip(cloud.w.chunks(CHUNK))
+}
+
+/// The pixel coordinates of up to [`CHUNK`] points (the rest of `us`, `vs` is left as it was); a
+/// point behind or at the camera gets `u = −1`, outside every map.
+#[inline(always)]
+fn project_chunk(
+    proj: &Projection,
+    xs: &[f32],
+    ys: &[f32],
+    zs: &[f32],
+    us: &mut [f32; CHUNK],
+    vs: &mut [f32; CHUNK],
+) {
+    let m = &proj.m;
+    for ((((u, v), &x), &y), &z) in us.iter_mut().zip(vs.iter_mut()).zip(xs).zip(ys).zip(zs) {
+        let w = m[8] * x + m[9] * y + m[10] * z + m[11];
+        let inv = 1.0 / w;
+        *u = if w > 0.1 {
+            (m[0] * x + m[1] * y + m[2] * z + m[3]) * inv
+        } else {
+            -1.0
+        };
+        *v = (m[4] * x + m[5] * y + m[6] * z + m[7]) * inv;
+    }
 }
 
 #[cfg(test)]
@@ -341,6 +356,61 @@ mod tests {
                 naive += cloud.w[i] * map.sample(u, v)
             });
             assert_eq!(sum_cloud(map, cloud, &proj).to_bits(), naive.to_bits());
+        }
+    }
+
+    #[test]
+    fn paired_gain_equals_the_point_by_point_comparison() {
+        let (mut f, k) = frame_with_line();
+        for i in 0..37 {
+            let t = i as f32;
+            f.horizontal.push_weighted(
+                [t * 0.05 - 0.9, t * 0.03 - 0.5, 10.0 - t * 0.4],
+                1.0 + t * 0.1,
+            );
+        }
+        let new = Projection::new(&k, &Pose::translation(0.01, -0.005, 0.0));
+        let old = Projection::new(&k, &Pose::identity());
+        // One point at a time: 0 behind the camera, the bilinear lookup elsewhere.
+        let at = |map: &ScoreMap, proj: &Projection, c: &PointsSoA, i: usize| {
+            let m = &proj.m;
+            let (x, y, z) = (c.x[i], c.y[i], c.z[i]);
+            let w = m[8] * x + m[9] * y + m[10] * z + m[11];
+            if w > 0.1 {
+                let inv = 1.0 / w;
+                let u = (m[0] * x + m[1] * y + m[2] * z + m[3]) * inv;
+                map.sample(u, (m[4] * x + m[5] * y + m[6] * z + m[7]) * inv)
+            } else {
+                0.0
+            }
+        };
+        for stage in [Stage::Fine, Stage::Coarse] {
+            let maps = f.maps(stage);
+            let (wh, wv) = f.cloud_factors(
+                f.horizontal.wsum.max(1e-6) as f64,
+                f.vertical.wsum.max(1e-6) as f64,
+                0.65f32 as f64,
+            );
+            let (mut gain, mut var) = (0.0f64, 0.0f64);
+            for (c, map, w) in [
+                (&f.horizontal, &maps[HORIZONTAL], wh),
+                (&f.vertical, &maps[VERTICAL], wv),
+            ] {
+                let (mut s, mut s2) = (0.0f64, 0.0f64);
+                for i in 0..c.len() {
+                    let d = c.w[i] as f64 * (at(map, &new, c, i) - at(map, &old, c, i)) as f64;
+                    s += d;
+                    s2 += d * d;
+                }
+                let n = c.len() as f64;
+                let mean = s / n;
+                var += n * w * w * (s2 / n - mean * mean).max(0.0);
+                gain += w * s;
+            }
+            let (g, se) = f.paired_gain(&new, &old, stage, 0.65);
+            assert_eq!(g.to_bits(), gain.to_bits(), "{stage:?}");
+            assert_eq!(se.to_bits(), var.sqrt().to_bits(), "{stage:?}");
+            assert!(g != 0.0, "the shift changes the score");
         }
     }
 }
