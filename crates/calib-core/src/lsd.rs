@@ -24,6 +24,8 @@ const DENSITY_THRESHOLD: f64 = 0.7;
 const LOG_EPSILON: f64 = 0.0;
 /// Bins of the gradient pseudo-ordering.
 const NORM_BINS: usize = 1024;
+/// A pixel that is no seed, among the norm bins.
+const NO_BIN: u16 = u16::MAX;
 
 /// One detected segment, in input-image pixels (the 2×2 gradient's half-pixel offset included).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -135,6 +137,8 @@ pub struct LineDetector {
     field: Vec<Grad>,
     used: Vec<bool>,
     bin_next: Vec<u32>,
+    /// Each pixel's norm bin ([`NO_BIN`]: not a seed).
+    bins: Vec<u16>,
     /// Seeds, as members.
     order: Vec<Member>,
     region: Vec<Member>,
@@ -174,6 +178,7 @@ impl LineDetector {
             field: vec![Grad::default(); padded],
             used: vec![true; padded],
             bin_next: vec![0; NORM_BINS],
+            bins: vec![NO_BIN; padded],
             order: Vec::with_capacity(cells),
             region: Vec::with_capacity(cells),
             segments: Vec::with_capacity(4096),
@@ -396,11 +401,22 @@ impl LineDetector {
         // value lies in [0, 1023], where the two agree).
         let bin_of =
             |n: f32| (((n / max) * (NORM_BINS as f32 - 1.0)) as i32 as usize).min(NORM_BINS - 1);
+        // Every pixel's bin first, in a loop of its own that the compiler issues 8 pixels at a
+        // time (the division included); then the counts, and the seeds from the same bins (it was
+        // one division per pixel for the counts and another for the seeds, one at a time).
+        let bins = &mut self.bins[..field.len()];
+        for (b, g) in bins.iter_mut().zip(field) {
+            *b = if g.norm > rho {
+                bin_of(g.norm) as u16
+            } else {
+                NO_BIN
+            };
+        }
         let next = &mut self.bin_next;
         next.fill(0);
         let mut strong = 0;
-        for g in field.iter().filter(|g| g.norm > rho) {
-            next[bin_of(g.norm)] += 1;
+        for &b in bins.iter().filter(|&&b| b != NO_BIN) {
+            next[b as usize] += 1;
             strong += 1;
         }
         // Running start positions, highest bin first.
@@ -414,9 +430,8 @@ impl LineDetector {
         for y in 0..h {
             for x in 0..w {
                 let i = (y + 1) * pw + x + 1;
-                let n = field[i].norm;
-                if n > rho {
-                    let b = bin_of(n);
+                let b = bins[i] as usize;
+                if b != NO_BIN as usize {
                     self.order[next[b] as usize] = Member {
                         i: i as u32,
                         x: x as u16,
