@@ -335,9 +335,9 @@ pub struct ImageFeatures {
 struct ClassScratch {
     col_buf: Vec<f32>,
     env_v: Vec<usize>,
-    /// `f(p) + p²` of the envelope's parabolas.
-    env_h: Vec<f32>,
-    env_z: Vec<f32>,
+    /// `f(p) + p²` of the envelope's parabolas, and their intersections as fractions.
+    env_h: Vec<i64>,
+    env_z: Vec<(i64, i64)>,
     env_out: Vec<f32>,
     box_tmp: Vec<f32>,
     box_inv_w: Vec<f32>,
@@ -353,8 +353,8 @@ impl ClassScratch {
         ClassScratch {
             col_buf: vec![0.0; n],
             env_v: vec![0; n],
-            env_h: vec![0.0; n],
-            env_z: vec![0.0; n + 1],
+            env_h: vec![0; n],
+            env_z: vec![(0, 0); n + 1],
             env_out: vec![0.0; n],
             box_tmp: vec![0.0; w * h],
             box_inv_w: vec![0.0; w],
@@ -871,8 +871,14 @@ fn equalize(gray: &mut [u8]) {
     }
 }
 
-/// One-dimensional squared distance transform of sampled function `f` into `d`.
-fn edt_1d(f: &[f32], d: &mut [f32], v: &mut [usize], hv: &mut [f32], z: &mut [f32]) {
+/// One-dimensional squared distance transform of sampled function `f` into `d`. `f` holds the
+/// squared distances down the columns, integers (or ≥ 1e19 where a column has no line pixel), so
+/// the lower envelope of the parabolas is built in integers: each intersection kept as a fraction
+/// and compared by cross-multiplying, where the float version divided at every comparison (the
+/// division's latency was the envelope's). Both give the exact transform: where a float
+/// intersection and its fraction order differently around a pixel, the two parabolas meet within
+/// a rounding error of it, and their values there are the same integer.
+fn edt_1d(f: &[f32], d: &mut [f32], v: &mut [usize], hv: &mut [i64], z: &mut [(i64, i64)]) {
     let n = f.len();
     if n == 0 {
         return;
@@ -882,51 +888,57 @@ fn edt_1d(f: &[f32], d: &mut [f32], v: &mut [usize], hv: &mut [f32], z: &mut [f3
         d.fill(1e20);
         return;
     };
-    // Indices go to floats through u32 (one conversion instruction; from usize it is a branchy
-    // sequence), and each parabola's `f(p) + p²` is kept with it instead of made again at every
-    // comparison: the same values, so the same distances, bit for bit.
-    let at = |q: usize| q as u32 as f32;
-    let h = |q: usize| f[q] + (q * q) as u32 as f32;
+    // Each parabola's `f(p) + p²` is kept with it instead of made again at every comparison.
+    let h = |q: usize| f[q] as i64 + (q * q) as i64;
+    // Intersections as (numerator, denominator ≥ 0); ∓∞ with a zero denominator.
+    const NEG_INF: (i64, i64) = (-1, 0);
+    const POS_INF: (i64, i64) = (1, 0);
     let mut k = 0usize;
     v[0] = first;
     hv[0] = h(first);
-    z[0] = f32::NEG_INFINITY;
-    z[1] = f32::INFINITY;
+    z[0] = NEG_INF;
+    z[1] = POS_INF;
     for (q, &fq) in f.iter().enumerate().skip(first + 1) {
         if fq >= 1e19 {
             continue;
         }
-        let (hq, qf) = (h(q), at(q));
+        let hq = h(q);
         loop {
-            let s = (hq - hv[k]) / (2.0 * (qf - at(v[k])));
-            if s <= z[k] && k > 0 {
+            // The intersection with parabola k, s = num / den (den > 0: v[k] < q); s ≤ z[k].
+            let (num, den) = (hq - hv[k], 2 * (q - v[k]) as i64);
+            let (zn, zd) = z[k];
+            let below = num * zd <= zn * den;
+            if below && k > 0 {
                 k -= 1;
                 continue;
             }
-            if s <= z[k] {
+            if below {
                 // k == 0 and the new parabola dominates everywhere.
                 v[0] = q;
                 hv[0] = hq;
-                z[0] = f32::NEG_INFINITY;
-                z[1] = f32::INFINITY;
+                z[0] = NEG_INF;
+                z[1] = POS_INF;
             } else {
                 k += 1;
                 v[k] = q;
                 hv[k] = hq;
-                z[k] = s;
-                z[k + 1] = f32::INFINITY;
+                z[k] = (num, den);
+                z[k + 1] = POS_INF;
             }
             break;
         }
     }
+    // Indices go to floats through u32 (one conversion instruction; from usize it is a branchy
+    // sequence).
+    let at = |q: usize| q as u32 as f32;
     let mut k = 0usize;
     for (q, dq) in d.iter_mut().enumerate() {
-        let qf = at(q);
-        while z[k + 1] < qf {
+        // z[k + 1] < q.
+        while z[k + 1].0 < q as i64 * z[k + 1].1 {
             k += 1;
         }
         let p = v[k];
-        let diff = qf - at(p);
+        let diff = at(q) - at(p);
         *dq = diff * diff + f[p];
     }
 }
@@ -1047,6 +1059,35 @@ mod tests {
         let want = brute(&f.lines[0], w, h);
         for (i, (got, want)) in f.dist2_of[0].iter().zip(&want).enumerate() {
             assert!((got - want).abs() < 1e-3, "pixel {i}: {got} vs {want}");
+        }
+    }
+
+    #[test]
+    fn edt_is_exact_bit_for_bit_at_camera_width() {
+        // KITTI's width, where intersections lie up to 1,242 px apart; sparse and dense line
+        // images, short runs along rows (as rendered segments are) and single pixels.
+        let (w, h) = (1242, 9);
+        let mut f = ImageFeatures::new(w as u32, h as u32, ImageConfig::default());
+        let mut seed = 99u64;
+        let mut next = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 33) as usize
+        };
+        for (pixels, run) in [(3, 1), (40, 1), (25, 6), (400, 1), (120, 9)] {
+            f.lines[0].fill(0);
+            for _ in 0..pixels {
+                let (x, y) = (next() % w, next() % h);
+                for dx in 0..run {
+                    f.lines[0][y * w + (x + dx).min(w - 1)] = 1;
+                }
+            }
+            f.distance_transform(0, 0);
+            let want = brute(&f.lines[0], w, h);
+            for (i, (got, want)) in f.dist2_of[0].iter().zip(&want).enumerate() {
+                assert_eq!(got.to_bits(), want.to_bits(), "{pixels} × {run}: pixel {i}");
+            }
         }
     }
 
