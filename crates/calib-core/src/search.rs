@@ -2,6 +2,7 @@
 //! fit of the score surface for the covariance.
 
 use std::collections::HashMap;
+use std::hash::{BuildHasherDefault, Hasher};
 
 use nalgebra::{Matrix6, SMatrix, SVector, SymmetricEigen, Vector6};
 use rayon::prelude::*;
@@ -118,7 +119,31 @@ impl Fresh {
 /// projection, so the cached value is the one a new computation would give, bit for bit.
 struct FrameCache {
     id: u64,
-    scores: HashMap<ScoreKey, f32>,
+    scores: HashMap<ScoreKey, f32, BuildHasherDefault<KeyHasher>>,
+}
+
+/// The score cache's hasher: a multiply-and-rotate over the key's words. The keys are the search's
+/// own projections, nothing an adversary chooses, and the default SipHash cost a 52-byte key's
+/// worth of rounds at every frame of every candidate.
+#[derive(Default)]
+struct KeyHasher(u64);
+
+impl Hasher for KeyHasher {
+    fn write(&mut self, bytes: &[u8]) {
+        for c in bytes.chunks(8) {
+            let mut w = [0u8; 8];
+            w[..c.len()].copy_from_slice(c);
+            self.write_u64(u64::from_le_bytes(w));
+        }
+    }
+
+    fn write_u64(&mut self, x: u64) {
+        self.0 = (self.0.rotate_left(5) ^ x).wrapping_mul(0x517c_c1b7_2722_0a95);
+    }
+
+    fn finish(&self) -> u64 {
+        self.0
+    }
 }
 
 /// The projection matrix's bits and the stage.
@@ -194,7 +219,7 @@ impl Searcher {
             cache: (0..CACHE_TABLES)
                 .map(|_| FrameCache {
                     id: 0,
-                    scores: HashMap::with_capacity(CACHE_ENTRIES),
+                    scores: HashMap::with_capacity_and_hasher(CACHE_ENTRIES, Default::default()),
                 })
                 .collect(),
             fresh: vec![Fresh::NONE; MAX_CANDIDATES],
