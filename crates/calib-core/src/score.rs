@@ -300,6 +300,20 @@ mod tests {
         (f, k)
     }
 
+    /// [`frame_with_line`] with 37 more horizontal points: past one chunk, with points behind the
+    /// camera, beyond the image and on its border.
+    fn frame_with_points_past_one_chunk() -> (WindowFrame, Intrinsics) {
+        let (mut f, k) = frame_with_line();
+        for i in 0..37 {
+            let t = i as f32;
+            f.horizontal.push_weighted(
+                [t * 0.05 - 0.9, t * 0.03 - 0.5, 10.0 - t * 0.4],
+                1.0 + t * 0.1,
+            );
+        }
+        (f, k)
+    }
+
     #[test]
     fn aligned_beats_shifted_and_hidden_points_count_zero() {
         let (f, k) = frame_with_line();
@@ -337,15 +351,7 @@ mod tests {
 
     #[test]
     fn sum_cloud_equals_the_point_by_point_sum() {
-        let (mut f, k) = frame_with_line();
-        // Past one chunk, with points behind the camera, beyond the image and on its border.
-        for i in 0..37 {
-            let t = i as f32;
-            f.horizontal.push_weighted(
-                [t * 0.05 - 0.9, t * 0.03 - 0.5, 10.0 - t * 0.4],
-                1.0 + t * 0.1,
-            );
-        }
+        let (f, k) = frame_with_points_past_one_chunk();
         let proj = Projection::new(&k, &Pose::identity());
         for (cloud, map) in [
             (&f.horizontal, &f.maps.fine[HORIZONTAL]),
@@ -361,28 +367,14 @@ mod tests {
 
     #[test]
     fn paired_gain_equals_the_point_by_point_comparison() {
-        let (mut f, k) = frame_with_line();
-        for i in 0..37 {
-            let t = i as f32;
-            f.horizontal.push_weighted(
-                [t * 0.05 - 0.9, t * 0.03 - 0.5, 10.0 - t * 0.4],
-                1.0 + t * 0.1,
-            );
-        }
+        let (f, k) = frame_with_points_past_one_chunk();
         let new = Projection::new(&k, &Pose::translation(0.01, -0.005, 0.0));
         let old = Projection::new(&k, &Pose::identity());
         // One point at a time: 0 behind the camera, the bilinear lookup elsewhere.
-        let at = |map: &ScoreMap, proj: &Projection, c: &PointsSoA, i: usize| {
-            let m = &proj.m;
-            let (x, y, z) = (c.x[i], c.y[i], c.z[i]);
-            let w = m[8] * x + m[9] * y + m[10] * z + m[11];
-            if w > 0.1 {
-                let inv = 1.0 / w;
-                let u = (m[0] * x + m[1] * y + m[2] * z + m[3]) * inv;
-                map.sample(u, (m[4] * x + m[5] * y + m[6] * z + m[7]) * inv)
-            } else {
-                0.0
-            }
+        let at = |map: &ScoreMap, proj: &Projection, c: &PointsSoA| {
+            let mut v = vec![0.0f32; c.len()];
+            for_each_projection(c, proj, |i, x, y| v[i] = map.sample(x, y));
+            v
         };
         for stage in [Stage::Fine, Stage::Coarse] {
             let maps = f.maps(stage);
@@ -397,8 +389,9 @@ mod tests {
                 (&f.vertical, &maps[VERTICAL], wv),
             ] {
                 let (mut s, mut s2) = (0.0f64, 0.0f64);
+                let (a, b) = (at(map, &new, c), at(map, &old, c));
                 for i in 0..c.len() {
-                    let d = c.w[i] as f64 * (at(map, &new, c, i) - at(map, &old, c, i)) as f64;
+                    let d = c.w[i] as f64 * (a[i] - b[i]) as f64;
                     s += d;
                     s2 += d * d;
                 }

@@ -169,6 +169,66 @@ const BLOCK: usize = 52;
 /// first spares scoring the rest.
 const ROT_BLOCK: usize = 14;
 
+/// What one pass of candidate scoring reads: the frames, their cache tables (from
+/// [`Searcher::cache_tables`]) and the stage.
+struct Scoring<'a> {
+    frames: &'a [&'a WindowFrame],
+    tables: &'a [Option<usize>; CACHED_FRAMES],
+    cache: &'a [FrameCache],
+    stage: Stage,
+    alpha: f32,
+}
+
+impl Scoring<'_> {
+    /// Window scores of the candidates `projs` into `scores` (a `None` keeps its score), each
+    /// frame's from its cache table when there; the scores computed go to `fresh`. Frame by frame:
+    /// the chunk's candidates all read one frame's maps before the next frame's, so that the map
+    /// lines its points land on stay in the core's cache (one candidate at a time over the
+    /// refinement's 18 frames, each read the lines of all 18 frames' maps, megabytes, before the
+    /// next candidate read them again). Each candidate's frame scores are summed in frame order as
+    /// [`Searcher::window_score`] does, so the result is the same bit for bit.
+    fn chunk(&self, projs: &[Option<Projection>], fresh: &mut [Fresh], scores: &mut [f64]) {
+        // What `Iterator::sum` starts from, so that the running sums below are its sums.
+        let zero: f64 = std::iter::empty::<f64>().sum();
+        for ((p, fresh), s) in projs.iter().zip(fresh.iter_mut()).zip(scores.iter_mut()) {
+            fresh.mask = 0;
+            if let Some(p) = p {
+                fresh.key = score_key(p, self.stage);
+                *s = zero;
+            }
+        }
+        for (j, f) in self.frames.iter().enumerate() {
+            let table = self.tables.get(j).copied().flatten();
+            let live = projs.iter().zip(fresh.iter_mut()).zip(scores.iter_mut());
+            for ((p, fresh), s) in live {
+                let Some(p) = p else { continue };
+                let v = match table.and_then(|t| self.cache[t].scores.get(&fresh.key)) {
+                    Some(&v) => v,
+                    None => {
+                        let v = f.score(p, self.stage, self.alpha);
+                        if table.is_some() {
+                            fresh.values[j] = v;
+                            fresh.mask |= 1u64 << j;
+                        }
+                        v
+                    }
+                };
+                *s += v as f64;
+            }
+        }
+    }
+
+    /// [`Scoring::chunk`] over the pool: one chunk of candidates per thread.
+    fn candidates(&self, projs: &[Option<Projection>], fresh: &mut [Fresh], scores: &mut [f64]) {
+        let chunk = projs.len().div_ceil(rayon::current_num_threads()).max(1);
+        projs
+            .par_chunks(chunk)
+            .zip(fresh.par_chunks_mut(chunk))
+            .zip(scores.par_chunks_mut(chunk))
+            .for_each(|((projs, fresh), scores)| self.chunk(projs, fresh, scores));
+    }
+}
+
 impl Default for Searcher {
     fn default() -> Self {
         Self::new()
@@ -268,76 +328,6 @@ impl Searcher {
         tables
     }
 
-    /// Window scores of the candidates `projs` into `scores` (a `None` keeps its score), each
-    /// frame's from its cache table when there; the scores computed go to `fresh`. Frame by frame:
-    /// the chunk's candidates all read one frame's maps before the next frame's, so that the map
-    /// lines its points land on stay in the core's cache (one candidate at a time over the
-    /// refinement's 18 frames, each read the lines of all 18 frames' maps, megabytes, before the
-    /// next candidate read them again). Each candidate's frame scores are summed in frame order as
-    /// [`Searcher::window_score`] does, so the result is the same bit for bit.
-    #[allow(clippy::too_many_arguments)]
-    fn score_chunk(
-        frames: &[&WindowFrame],
-        tables: &[Option<usize>; CACHED_FRAMES],
-        cache: &[FrameCache],
-        projs: &[Option<Projection>],
-        stage: Stage,
-        alpha: f32,
-        fresh: &mut [Fresh],
-        scores: &mut [f64],
-    ) {
-        // What `Iterator::sum` starts from, so that the running sums below are its sums.
-        let zero: f64 = std::iter::empty::<f64>().sum();
-        for ((p, fresh), s) in projs.iter().zip(fresh.iter_mut()).zip(scores.iter_mut()) {
-            fresh.mask = 0;
-            if let Some(p) = p {
-                fresh.key = score_key(p, stage);
-                *s = zero;
-            }
-        }
-        for (j, f) in frames.iter().enumerate() {
-            let table = tables.get(j).copied().flatten();
-            let live = projs.iter().zip(fresh.iter_mut()).zip(scores.iter_mut());
-            for ((p, fresh), s) in live {
-                let Some(p) = p else { continue };
-                let v = match table.and_then(|t| cache[t].scores.get(&fresh.key)) {
-                    Some(&v) => v,
-                    None => {
-                        let v = f.score(p, stage, alpha);
-                        if table.is_some() {
-                            fresh.values[j] = v;
-                            fresh.mask |= 1u64 << j;
-                        }
-                        v
-                    }
-                };
-                *s += v as f64;
-            }
-        }
-    }
-
-    /// [`Searcher::score_chunk`] over the pool: one chunk of candidates per thread.
-    #[allow(clippy::too_many_arguments)]
-    fn score_candidates(
-        frames: &[&WindowFrame],
-        tables: &[Option<usize>; CACHED_FRAMES],
-        cache: &[FrameCache],
-        projs: &[Option<Projection>],
-        stage: Stage,
-        alpha: f32,
-        fresh: &mut [Fresh],
-        scores: &mut [f64],
-    ) {
-        let chunk = projs.len().div_ceil(rayon::current_num_threads()).max(1);
-        projs
-            .par_chunks(chunk)
-            .zip(fresh.par_chunks_mut(chunk))
-            .zip(scores.par_chunks_mut(chunk))
-            .for_each(|((projs, fresh), scores)| {
-                Self::score_chunk(frames, tables, cache, projs, stage, alpha, fresh, scores)
-            });
-    }
-
     /// Enter the fresh scores of candidates `range` into the cache.
     fn remember(&mut self, tables: &[Option<usize>; CACHED_FRAMES], range: std::ops::Range<usize>) {
         for i in range {
@@ -365,16 +355,14 @@ impl Searcher {
     ) -> f64 {
         let tables = self.cache_tables(frames);
         let mut s = [0.0];
-        Self::score_chunk(
+        let scoring = Scoring {
             frames,
-            &tables,
-            &self.cache,
-            &[Some(Projection::new(k, t))],
+            tables: &tables,
+            cache: &self.cache,
             stage,
             alpha,
-            &mut self.fresh[..1],
-            &mut s,
-        );
+        };
+        scoring.chunk(&[Some(Projection::new(k, t))], &mut self.fresh[..1], &mut s);
         self.remember(&tables, 0..1);
         s[0]
     }
@@ -423,16 +411,14 @@ impl Searcher {
                 *s = f64::NEG_INFINITY;
             }
         }
-        Self::score_candidates(
+        let scoring = Scoring {
             frames,
-            &tables,
-            &self.cache,
-            projs,
+            tables: &tables,
+            cache: &self.cache,
             stage,
             alpha,
-            &mut self.fresh[range.clone()],
-            scores,
-        );
+        };
+        scoring.candidates(projs, &mut self.fresh[range.clone()], scores);
         self.remember(&tables, range);
     }
 
@@ -570,16 +556,14 @@ impl Searcher {
             *s = f64::NEG_INFINITY;
             *proj = bounds.contains(p).then(|| Projection::new(k, p));
         }
-        Self::score_candidates(
+        let scoring = Scoring {
             frames,
-            &tables,
-            &self.cache,
-            projs,
+            tables: &tables,
+            cache: &self.cache,
             stage,
             alpha,
-            &mut self.fresh[..count],
-            scores,
-        );
+        };
+        scoring.candidates(projs, &mut self.fresh[..count], scores);
         for ((_, g), &s) in self.grid.iter_mut().zip(scores.iter()) {
             *g = s;
         }
