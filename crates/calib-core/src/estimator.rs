@@ -754,6 +754,7 @@ impl Estimator {
                     ndt: Ndt::new(cfg.ndt.clone()),
                     odom: Pose::identity(),
                     motion: Pose::identity(),
+                    motion_dt_s: 0.0,
                     last_stamp: None,
                     max_gap_s: cfg.max_gap_s,
                     predicted: None,
@@ -1798,6 +1799,12 @@ fn shift_confirmed(
 
 /// A motion over `ratio` times its duration at the same velocity (screw interpolation's first order:
 /// scaled rotation vector and translation; the motions compared are a fraction of a second).
+/// The time a registration's motion spans, as a whole number of sweep periods (at least one): whole,
+/// so that the stamps' jitter leaves consecutive scans at exactly one period.
+fn motion_span_s(dt_s: f64, rate_hz: f64) -> f64 {
+    (dt_s * rate_hz).round().max(1.0) / rate_hz
+}
+
 fn scaled(p: &Pose, ratio: f64) -> Pose {
     Pose::from_parts(
         (p.translation.vector * ratio).into(),
@@ -2050,6 +2057,8 @@ struct Odometry {
     ndt: Ndt,
     odom: Pose,
     motion: Pose,
+    /// The time `motion` spans: one sweep period, or more when frames were dropped or shed.
+    motion_dt_s: f64,
     last_stamp: Option<f64>,
     max_gap_s: f64,
     /// The last motion taken for the vehicle's (a jump's is not): what the next one is compared to.
@@ -2091,7 +2100,10 @@ impl LocalMap {
         let cfg = self.lidar.config();
         let s = &mut self.scans[slot];
         if cfg.deskew && matches!(status, LocalMapStatus::Registered { .. }) {
-            let period = 1.0 / cfg.rate_hz;
+            // The motion since the scan registered onto spans more than one sweep when frames
+            // between were dropped or shed: taken over one, it de-skewed by twice the motion (on
+            // protocol seeds 1-24 with every other frame skipped, 0.258° against 0.189°).
+            let period = motion_span_s(self.odometry.motion_dt_s, cfg.rate_hz);
             self.lidar.deskew(
                 &mut s.lines,
                 &self.odometry.motion,
@@ -2177,6 +2189,7 @@ impl Odometry {
                     return LocalMapStatus::Reset(ResetReason::Implausible);
                 }
                 self.motion = r.transform;
+                self.motion_dt_s = dt;
                 self.odom *= r.transform;
                 // Constant velocity over the time between the scans: a dropped frame doubles the
                 // motion, which is no jump.
@@ -2232,6 +2245,19 @@ mod tests {
             // The jump did move the projection: without the carry the points land elsewhere.
             assert!((old - after * x).norm() > 1e-3);
         }
+    }
+
+    #[test]
+    fn a_motion_spans_the_whole_sweeps_between_its_scans() {
+        // KITTI's stamps jitter by milliseconds about 0.1 s: one sweep, exactly as configured.
+        assert_eq!(motion_span_s(0.1036, 10.0), 1.0 / 10.0);
+        assert_eq!(motion_span_s(0.0968, 10.0), 1.0 / 10.0);
+        // A frame dropped or shed between them: two sweeps; two: three.
+        assert_eq!(motion_span_s(0.2011, 10.0), 2.0 / 10.0);
+        assert_eq!(motion_span_s(0.297, 10.0), 3.0 / 10.0);
+        // Never less than one.
+        assert_eq!(motion_span_s(0.01, 10.0), 1.0 / 10.0);
+        assert_eq!(motion_span_s(0.4, 5.0), 2.0 / 5.0);
     }
 
     #[test]
