@@ -214,6 +214,87 @@ fn a_kitti_layout_drive_runs_and_loops() {
     assert_eq!(report["frames"][4]["source"].as_str(), Some("0000000000"));
 }
 
+#[test]
+fn frames_shed_hold_the_estimate_and_count_in_the_errors_not_the_times() {
+    let dir = scratch("shed");
+    let out = dir.join("out");
+    let o = eval(&[
+        "--synthetic",
+        "1",
+        "--paper-drift",
+        "1",
+        "--frames",
+        "9",
+        "--skip",
+        "0",
+        "--process-every",
+        "3",
+        "--out",
+        out.to_str().expect("utf-8"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("report.json")).expect("report"))
+            .expect("json");
+    let frames = report["frames"].as_array().expect("frames");
+    assert_eq!(frames.len(), 9);
+    let mut processed_times = Vec::new();
+    for (k, f) in frames.iter().enumerate() {
+        assert_eq!(f["frame"].as_u64(), Some(k as u64));
+        assert_eq!(
+            f["source"].as_str(),
+            Some(format!("synthetic-{k:04}").as_str())
+        );
+        if k % 3 == 0 {
+            assert_ne!(f["state"], "shed", "frame {k}");
+            processed_times.push(f["update_ms"].as_f64().expect("time"));
+        } else {
+            // What the frame before published stands, against this frame's truth.
+            let before = &frames[k - 1];
+            assert_eq!(f["state"], "shed", "frame {k}");
+            assert_eq!(f["T_cam_lidar"], before["T_cam_lidar"], "frame {k}");
+            assert_eq!(f["updated"], false);
+            assert_eq!(f["update_ms"].as_f64(), Some(0.0));
+            assert!(f["rot_err_deg"].as_array().is_some_and(|e| e.len() == 3));
+        }
+    }
+    // Frame 0 starts 1° off on each axis; the mean counts the shed frames' errors too.
+    let summary = &report["summary"];
+    let mean = frames
+        .iter()
+        .map(|f| {
+            f["rot_err_deg"]
+                .as_array()
+                .expect("errors")
+                .iter()
+                .map(|x| x.as_f64().expect("number").abs())
+                .sum::<f64>()
+                / 3.0
+        })
+        .sum::<f64>()
+        / 9.0;
+    assert!(
+        (summary["rot_mean_deg"].as_f64().expect("mean") - mean).abs() < 1e-9,
+        "{summary}"
+    );
+    let slowest = processed_times.iter().copied().fold(0.0, f64::max);
+    assert_eq!(
+        summary["update_ms_max"].as_f64(),
+        Some(slowest),
+        "{summary}"
+    );
+    let o = eval(&[
+        "--synthetic",
+        "1",
+        "--process-every",
+        "0",
+        "--out",
+        out.to_str().expect("utf-8"),
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--process-every"));
+}
+
 /// Break one file of a fresh drive, run both offline tools on it (`calib-eval` and `kitti-replay`), and
 /// expect from each a non-zero exit whose message names `culprit`.
 fn refused(name: &str, break_it: impl FnOnce(&Path), culprit: &str, extra: &[&str]) {

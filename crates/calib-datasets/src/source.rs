@@ -138,6 +138,14 @@ impl FrameSource {
         }
     }
 
+    /// Frame `j`'s name in reports: the drive's file stem, or `synthetic-NNNN`.
+    pub fn frame_name(&self, j: usize) -> String {
+        match self {
+            FrameSource::Kitti(d) => d.frames[j].stem.clone(),
+            FrameSource::Synthetic { .. } => format!("synthetic-{j:04}"),
+        }
+    }
+
     /// Load frame `j`; images must have the size of the first one.
     pub fn load(&self, j: usize) -> Result<Frame, ReadError> {
         match self {
@@ -156,7 +164,7 @@ impl FrameSource {
                 }
                 let scan = read_velodyne_bin(&f.scan)?;
                 Ok(Frame {
-                    source: f.stem.clone(),
+                    source: self.frame_name(j),
                     image,
                     scan,
                     stamp_s: f.stamp_s,
@@ -165,7 +173,7 @@ impl FrameSource {
             FrameSource::Synthetic { world, .. } => {
                 let f = world.frame(j);
                 Ok(Frame {
-                    source: format!("synthetic-{j:04}"),
+                    source: self.frame_name(j),
                     image: f.image,
                     scan: f.scan,
                     stamp_s: f.stamp_s,

@@ -56,6 +56,11 @@ struct Args {
     /// Override a tunable, `KEY=VALUE` (repeatable); see `calib_eval::overrides` for the keys.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     set: Vec<String>,
+    /// Process one frame in N, as the daemon does when it sheds every other frame under a load no
+    /// frame can meet its deadline in; the others are skipped whole and keep the held estimate
+    /// (their records say `shed`, and count in the errors but not in the update times).
+    #[arg(long, default_value_t = 1)]
+    process_every: usize,
     /// Frames with projection overlays (default: first, a middle one, last).
     #[arg(long, value_delimiter = ',')]
     overlays: Option<Vec<usize>>,
@@ -90,6 +95,9 @@ fn run(args: Args) -> Result<()> {
     if args.loops == 0 {
         bail!("--loops must be at least 1");
     }
+    if args.process_every == 0 {
+        bail!("--process-every must be at least 1");
+    }
     let total = range.len() * args.loops;
     let drift = Drift::select(args.drift.as_deref(), args.paper_drift, total as u64)?;
     std::fs::create_dir_all(&args.out)
@@ -123,8 +131,22 @@ fn run(args: Args) -> Result<()> {
     let mut held = t_calib;
     for f in 0..total {
         let j = range.start + f % range.len();
-        let mut frame = source.load(j)?;
         let d = drift.at(f as u64);
+        if f % args.process_every != 0 {
+            let Some(last) = records.last() else {
+                bail!("frame {f}: shed before any frame was processed");
+            };
+            records.push(shed_record(
+                last,
+                f,
+                source.frame_name(j),
+                &held,
+                &(d * t_calib),
+                &t_calib,
+            ));
+            continue;
+        }
+        let mut frame = source.load(j)?;
         apply_drift(&mut frame.scan, &t_calib, &d);
         let truth = d * t_calib;
         let t0 = Instant::now();
@@ -229,6 +251,40 @@ fn run(args: Args) -> Result<()> {
         plot_path.display()
     );
     Ok(())
+}
+
+/// A frame skipped whole: the estimator never sees it, and what it published last stands.
+fn shed_record(
+    last: &FrameRecord,
+    frame: usize,
+    source: String,
+    held: &calib_core::Pose,
+    truth: &calib_core::Pose,
+    t_calib: &calib_core::Pose,
+) -> FrameRecord {
+    let err = PoseError::between(held, truth);
+    let before = PoseError::between(t_calib, truth);
+    FrameRecord {
+        frame,
+        source,
+        t_true: pose_to_row_major(truth).to_vec(),
+        state: "shed".into(),
+        updated: false,
+        update: None,
+        replaced_rot_err_mean_deg: None,
+        odometry_proposal_rot_err_deg: None,
+        update_ms: 0.0,
+        ahead_ms: 0.0,
+        rot_err_deg: err.rot_deg.to_vec(),
+        rot_err_angle_deg: err.angle_deg,
+        trans_err_m: err.trans_m.to_vec(),
+        uncorrected_rot_err_deg: before.rot_deg.to_vec(),
+        uncorrected_trans_err_m: before.trans_m.to_vec(),
+        points_h: 0,
+        points_v: 0,
+        segments: 0,
+        ..last.clone()
+    }
 }
 
 /// `--set KEY=VALUE`: a tunable of the estimator by name ([`EstimatorConfig::set`]).

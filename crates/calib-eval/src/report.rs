@@ -178,9 +178,11 @@ impl Summary {
         let n = if counted.is_empty() { f64::INFINITY } else { n };
         let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
         let angle = |v: &[f64]| norm(v);
-        let mut times: Vec<f64> = records.iter().map(|r| r.update_ms).collect();
+        // A shed frame took no time: it is no update.
+        let updates = || records.iter().filter(|r| r.state != "shed");
+        let mut times: Vec<f64> = updates().map(|r| r.update_ms).collect();
         times.sort_by(f64::total_cmp);
-        let mut ahead: Vec<f64> = records.iter().map(|r| r.ahead_ms).collect();
+        let mut ahead: Vec<f64> = updates().map(|r| r.ahead_ms).collect();
         ahead.sort_by(f64::total_cmp);
         let mut by_source = std::collections::BTreeMap::<String, SourceSummary>::new();
         for r in &counted {
