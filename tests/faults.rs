@@ -427,11 +427,92 @@ fn under_a_cpu_hog_frames_are_dropped_and_counted_and_nothing_deadlocks() {
     let n = |k: &str| c[k].as_u64().unwrap_or(0);
     assert_eq!(n("scans_received") + n("lost_in_transport"), frames, "{c}");
     assert_eq!(
-        n("frames_processed") + n("dropped_under_pressure") + n("unpaired_scans") + n("rejected"),
+        n("frames_processed")
+            + n("dropped_under_pressure")
+            + n("shed_late")
+            + n("unpaired_scans")
+            + n("rejected"),
         n("scans_received"),
         "every received scan is processed or counted: {c}"
     );
     assert!(n("frames_processed") > 0, "{c}");
+    // Shedding never skips two frames in a row.
+    assert!(
+        n("shed_late") <= n("frames_processed") + n("rejected") + 1,
+        "{c}"
+    );
+}
+
+#[test]
+fn with_a_deadline_no_frame_can_meet_every_other_frame_is_shed_and_estimates_still_come() {
+    let _serial = serial();
+    let drive = kitti_drive();
+    let scene = Scene::new("shed");
+    let latency = scene.path("latency.json");
+    let toml = scene.path("daemon.toml");
+    std::fs::write(&toml, "[daemon]\nupdate_deadline_ms = 1\n").expect("write");
+    let mut daemon = scene.daemon(
+        "daemon.log",
+        &drive,
+        &["--reset", "--config", toml.to_str().expect("utf-8")],
+    );
+    let (mut listener, jsonl) = scene.listener("ext", &["--idle-exit", "3"]);
+    // Scans with their images: each frame waits for its scan whole, where shedding decides (a scan
+    // that comes after its image has been worked on is taken up the moment it comes, not shed).
+    // 4 Hz: slow enough that nothing is dropped under pressure.
+    let mut replay = scene.spawn(
+        "kitti-replay",
+        "replay.log",
+        &[
+            "--kitti-raw",
+            drive.to_str().expect("utf-8"),
+            "--rate",
+            "4",
+            "--scan-lag",
+            "0",
+        ],
+    );
+    assert_eq!(
+        replay.wait(Duration::from_secs(60)),
+        Some(0),
+        "{}",
+        replay.log_text()
+    );
+    assert_eq!(
+        listener.wait(Duration::from_secs(60)),
+        Some(0),
+        "{}",
+        listener.log_text()
+    );
+    daemon.interrupt();
+    let c = counters(&latency);
+    let n = |k: &str| c[k].as_u64().expect("counter");
+    assert_eq!(
+        n("dropped_under_pressure") + n("lost_in_transport"),
+        0,
+        "{c}"
+    );
+    assert_eq!(n("rejected") + n("unpaired_scans"), 0, "{c}");
+    // The first frame has nothing to predict from and is processed; from then on, shed and
+    // processed alternate.
+    let (processed, shed) = (n("frames_processed"), n("shed_late"));
+    assert_eq!(processed + shed, n("scans_received"), "{c}");
+    assert!(processed == shed || processed == shed + 1, "{c}");
+    assert!(shed >= 10, "{c}");
+    // Every processed frame published its estimate, never two frames in a row went without one,
+    // and the messages count the shed frames.
+    let lines = json_lines(&jsonl);
+    let mut frames: Vec<u64> = lines.iter().filter_map(|l| l["frame"].as_u64()).collect();
+    frames.dedup();
+    assert_eq!(frames.len() as u64, processed, "{frames:?}");
+    assert!(
+        frames
+            .windows(2)
+            .all(|w| w[1] == w[0] + 1 || w[1] == w[0] + 2),
+        "{frames:?}"
+    );
+    let last = lines.last().expect("a message");
+    assert_eq!(last["dropped_frames"].as_u64(), Some(shed), "{last}");
 }
 
 #[test]

@@ -122,6 +122,7 @@ fn kitti_replay_through_the_sidecar_gives_the_offline_estimates() {
     // A loaded machine (another test's processes) can also leave a scan unpaired: its camera frame
     // gave way to the next in the inbox.
     let dropped = c["dropped_under_pressure"].as_u64().expect("count")
+        + c["shed_late"].as_u64().expect("count")
         + c["lost_in_transport"].as_u64().expect("count")
         + c["unpaired_scans"].as_u64().expect("count");
     let processed = c["frames_processed"].as_u64().expect("count") as usize;

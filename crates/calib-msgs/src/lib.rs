@@ -149,7 +149,7 @@ pub struct Extrinsics {
     pub confidence: f64,
     /// One of [`state`].
     pub state: u32,
-    /// Frames dropped by the daemon since it started (pressure, bad input).
+    /// Frames dropped by the daemon since it started (pressure, shed late, bad input).
     pub dropped_frames: u32,
     /// Sequence numbers of the newest camera frame and LiDAR scan the estimate used.
     pub camera_sequence: u64,

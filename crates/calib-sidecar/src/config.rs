@@ -43,6 +43,10 @@ pub struct DaemonConfig {
     pub pair_tolerance_ms: f64,
     /// No frame for this long: publish the held extrinsic with state `no_input`.
     pub input_timeout_ms: u64,
+    /// A frame whose update would end later than this after its scan's publication, from how long
+    /// it has waited and how long frames have been taking, is shed before any work on it (never
+    /// two in a row); 0 never sheds.
+    pub update_deadline_ms: f64,
     /// Frame names carried by the extrinsics messages.
     pub parent_frame: String,
     pub child_frame: String,
@@ -53,6 +57,8 @@ impl Default for DaemonConfig {
         DaemonConfig {
             pair_tolerance_ms: 50.0,
             input_timeout_ms: 1000,
+            // The update latency the sidecar is held to at 10 Hz.
+            update_deadline_ms: 100.0,
             parent_frame: "camera".into(),
             child_frame: "lidar".into(),
         }
@@ -106,6 +112,9 @@ pub fn parse_config(
     let d = &layout.daemon;
     if !(d.pair_tolerance_ms.is_finite() && d.pair_tolerance_ms >= 0.0) {
         return Err(err(path, None, "[daemon] pair_tolerance_ms must be ≥ 0"));
+    }
+    if !(d.update_deadline_ms.is_finite() && d.update_deadline_ms >= 0.0) {
+        return Err(err(path, None, "[daemon] update_deadline_ms must be ≥ 0"));
     }
     Ok((layout.daemon, est))
 }

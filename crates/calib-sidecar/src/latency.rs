@@ -29,6 +29,9 @@ pub struct Counters {
     pub frames_processed: u64,
     /// Pairs dropped because the worker was busy and a newer pair arrived (drop-oldest).
     pub dropped_under_pressure: u64,
+    /// Pairs skipped before any work because they had waited too long to meet the update deadline
+    /// (`[daemon] update_deadline_ms`).
+    pub shed_late: u64,
     /// Sequence gaps: samples the transport overwrote before the daemon read them (safe overflow) or
     /// the producer never sent.
     pub lost_in_transport: u64,

@@ -4,6 +4,7 @@
 pub mod config;
 pub mod latency;
 pub mod pairing;
+pub mod shedding;
 pub mod state;
 
 /// The tracing setup of every binary: `RUST_LOG` (default `info`) to stderr; iceoryx2's log routed in.

@@ -33,6 +33,7 @@ use calib_msgs::{ALGORITHM_VERSION, CameraInfo, Extrinsics, PIXEL_GRAY8, SCHEMA_
 use calib_sidecar::config::{DaemonConfig, read_config, read_initial_extrinsic, rig_defaults};
 use calib_sidecar::latency::{Counters, Latency, StageTimes};
 use calib_sidecar::pairing::{Inbox, Paired, Pairer, Stamped, Work};
+use calib_sidecar::shedding::Shedder;
 use calib_sidecar::state::{
     PersistedState, default_path, read as read_state, write as write_state,
 };
@@ -529,7 +530,7 @@ impl Outgoing {
             Ok(c) => *c,
             Err(p) => *p.into_inner(),
         };
-        self.msg.dropped_frames = (c.dropped_under_pressure + c.rejected) as u32;
+        self.msg.dropped_frames = (c.dropped_under_pressure + c.shed_late + c.rejected) as u32;
         self.msg.publish_stamp_ns = now_ns();
         match p.publish(&self.msg) {
             Ok(_) => bump(counters, |c| c.extrinsics_published += 1),
@@ -707,6 +708,7 @@ fn worker_loop(
     let mut est: Option<Estimator> = None;
     let tol_ns = (ctx.dcfg.pair_tolerance_ms * 1e6) as u64;
     let mut pairer: Pairer<Cam, Scan> = Pairer::new(tol_ns, PAIRER_CAMERAS);
+    let mut shedder = Shedder::new(ctx.dcfg.update_deadline_ms);
     let mut ahead: Option<Ahead> = None;
     let mut deferred: Option<WorkItem> = None;
     // How long after its camera frame the last processed scan was published.
@@ -763,10 +765,21 @@ fn worker_loop(
         let Some(e) = est.as_mut() else {
             continue;
         };
-        let (camera, scan_sample, t_start, prepared) = match pair {
+        let (camera, scan_sample, t_start, image_done, prepared) = match pair {
             Some((camera, scan)) => {
                 let t_start = now_ns();
                 let early = ahead.take().filter(|a| a.camera == camera_key(&camera));
+                let waited_us = t_start.saturating_sub(scan.user_header().publish_stamp_ns) / 1000;
+                if !shedder.admit(waited_us, early.is_some()) {
+                    tracing::debug!(
+                        seq = scan.user_header().sequence,
+                        waited_ms = waited_us / 1000,
+                        "shed: too late to meet the update deadline"
+                    );
+                    bump(counters, |c| c.shed_late += 1);
+                    continue;
+                }
+                let image_done = early.is_some();
                 let _span =
                     tracing::debug_span!("features", seq = scan.user_header().sequence).entered();
                 let prepared = match early {
@@ -775,7 +788,7 @@ fn worker_loop(
                     }),
                     None => e.prepare(&image_view(&camera), &scan_view(&scan), scan_stamp_s(&scan)),
                 };
-                (camera, scan, t_start, prepared)
+                (camera, scan, t_start, image_done, prepared)
             }
             None => {
                 // A camera frame with no scan yet: its line segments now, once, when scans have been
@@ -794,15 +807,18 @@ fn worker_loop(
                 ahead = None;
                 let outcome = image_ahead(e, &cam, inbox, &pairer, &mut deferred);
                 let Cam(camera) = cam;
-                let (scan, t_start, prepared) = match outcome {
+                // A scan taken up the moment it came: it has not waited, so nothing here is shed.
+                let (scan, t_start, image_done, prepared) = match outcome {
                     AheadOutcome::Imaged(image, scan, t_start) => {
                         let _span =
                             tracing::debug_span!("features", seq = scan.user_header().sequence)
                                 .entered();
                         let prepared = image.and_then(|image| with_lidar(e, &scan, image));
-                        (scan, t_start, prepared)
+                        (scan, t_start, true, prepared)
                     }
-                    AheadOutcome::Prepared(prepared, scan, t_start) => (scan, t_start, prepared),
+                    AheadOutcome::Prepared(prepared, scan, t_start) => {
+                        (scan, t_start, false, prepared)
+                    }
                     AheadOutcome::NoScan(image) => {
                         // Its scan is late: the image stage waits with the frame. A refused image
                         // is reported when its scan comes.
@@ -817,7 +833,7 @@ fn worker_loop(
                 // Camera frame taken → its scan taken.
                 latency.record_lines_ahead(t_start.saturating_sub(t0) / 1000);
                 bump(counters, |c| c.images_prepared_ahead += 1);
-                (camera, scan, t_start, prepared)
+                (camera, scan, t_start, image_done, prepared)
             }
         };
         let ch = *camera.user_header();
@@ -879,6 +895,7 @@ fn worker_loop(
         // Release the shared-memory samples before the (slow) state write.
         drop((camera, scan_sample));
         let us = |a: u64, b: u64| b.saturating_sub(a) / 1000;
+        shedder.record(us(t_start, t_pub), image_done);
         latency.record(&StageTimes {
             wait_us: us(sh.publish_stamp_ns, t_start),
             features_us: us(t_start, t_feat),
