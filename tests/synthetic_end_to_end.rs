@@ -91,3 +91,37 @@ fn without_drift_the_published_extrinsic_stays_put() {
     );
     assert!(mean_axis_deg(&r.errors, 0) < 0.05);
 }
+
+/// The scans merged into the local map on each frame, frames `skip` apart.
+fn merged_scans(skip: usize) -> Vec<usize> {
+    let source = FrameSource::synthetic(1, 16);
+    let t = source.t_calib();
+    let mut est = calib_core::Estimator::new(source.estimator_config(), source.intrinsics(), t);
+    (0..16)
+        .step_by(skip)
+        .map(|f| {
+            let fr = source.load(f).expect("frame loads");
+            let r = est
+                .update(
+                    &fr.image.view(),
+                    &calib_core::ScanView { points: &fr.scan },
+                    fr.stamp_s,
+                    f as u64,
+                )
+                .expect("valid frame");
+            match r.local_map {
+                calib_core::LocalMapStatus::Registered { scans, .. } => scans,
+                calib_core::LocalMapStatus::Reset(_) => 1,
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn the_local_map_spans_the_same_time_when_frames_are_skipped() {
+    // Every frame: the scan and the two before it, 0.2 s of travel.
+    assert_eq!(merged_scans(1)[..6], [1, 2, 3, 3, 3, 3]);
+    // Every other frame (a daemon shedding under load): the scan and the one before it, 0.2 s,
+    // not the 0.4 s three scans would span.
+    assert_eq!(merged_scans(2)[..6], [1, 2, 2, 2, 2, 2]);
+}

@@ -22,7 +22,8 @@ pub struct EstimatorConfig {
     pub ndt: NdtConfig,
     /// Frames in the causal score window (the paper: 3).
     pub window: usize,
-    /// Scans merged into the local map by NDT (the current one plus the previous ones; the paper: 3).
+    /// Scans merged into the local map by NDT (the current one plus the previous ones; the paper: 3),
+    /// of those within the time as many consecutive sweeps span (fewer when frames were skipped).
     pub local_map_scans: usize,
     /// Weight of horizontal line points against vertical ones (the paper: 0.65).
     pub alpha: f32,
@@ -647,6 +648,7 @@ impl std::error::Error for UpdateError {}
 struct StoredScan {
     lines: LineCloud,
     odom: Pose,
+    stamp_s: f64,
     valid: bool,
 }
 
@@ -730,6 +732,7 @@ impl Estimator {
             .map(|_| StoredScan {
                 lines: LineCloud::with_capacity(per_scan),
                 odom: Pose::identity(),
+                stamp_s: 0.0,
                 valid: false,
             })
             .collect();
@@ -2113,11 +2116,21 @@ impl LocalMap {
             );
         }
         s.odom = self.odometry.odom;
+        s.stamp_s = stamp_s;
         s.valid = true;
         self.merged.clear();
         let inv = self.odometry.odom.inverse();
         let mut merged_scans = 0;
-        for s in self.scans.iter().filter(|s| s.valid) {
+        // The scans of the time that many consecutive sweeps span (with half a period for the
+        // stamps' jitter): with frames skipped, as many scans would reach further back, and merged
+        // over 0.4 s of travel instead of 0.2 s they cost accuracy (protocol seeds 1-24, every
+        // other frame skipped: 0.189° with three scans, 0.167° with the two of the span).
+        let span_s = (self.scans.len() as f64 - 0.5) / cfg.rate_hz;
+        for s in self
+            .scans
+            .iter()
+            .filter(|s| s.valid && stamp_s - s.stamp_s < span_s)
+        {
             let rel = inv * s.odom;
             self.merged
                 .horizontal
