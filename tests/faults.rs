@@ -393,7 +393,14 @@ fn under_a_cpu_hog_frames_are_dropped_and_counted_and_nothing_deadlocks() {
     let drive = kitti_drive();
     let scene = Scene::new("hog");
     let latency = scene.path("latency.json");
-    let mut daemon = scene.daemon("daemon.log", &drive, &["--reset"]);
+    // Shedding on, so that it runs under a real load too.
+    let toml = scene.path("daemon.toml");
+    std::fs::write(&toml, "[daemon]\nupdate_deadline_ms = 100\n").expect("write");
+    let mut daemon = scene.daemon(
+        "daemon.log",
+        &drive,
+        &["--reset", "--config", toml.to_str().expect("utf-8")],
+    );
     // Both cores busy beside the daemon.
     let hogs: Vec<_> = (0..2)
         .map(|_| {

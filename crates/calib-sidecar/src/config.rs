@@ -57,8 +57,10 @@ impl Default for DaemonConfig {
         DaemonConfig {
             pair_tolerance_ms: 50.0,
             input_timeout_ms: 1000,
-            // The update latency the sidecar is held to at 10 Hz.
-            update_deadline_ms: 100.0,
+            // Off: with both cores taken, shedding at 100 ms took a fifth off the update p99 and
+            // cost accuracy in every run measured (README, "Latency"); a deployment that needs
+            // the latency more than the estimate sets it.
+            update_deadline_ms: 0.0,
             parent_frame: "camera".into(),
             child_frame: "lidar".into(),
         }

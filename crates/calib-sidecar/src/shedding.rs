@@ -3,6 +3,11 @@
 //! and hold up the frame after it, which then ends late too; skipped, the worker is free when the
 //! next frame comes, and that one starts fresh. The estimator copes with the gap as with a dropped
 //! frame (its odometry scales the motion by the time between the scans it saw).
+//!
+//! What it costs: the frames shed are evidence the estimator does not see. Through the sidecar,
+//! with both cores taken, shedding at a 100 ms deadline lost about a twelfth of the frames where
+//! running without it lost about a sixteenth (unpaired and dropped), and the published estimates
+//! were worse in every pair of runs; the daemon therefore sheds only when configured to.
 
 /// Whether to start on a frame, from how long it has waited and how long such frames have been
 /// taking to process.

@@ -10,6 +10,8 @@
 //! stage and the search. Once a frame's extrinsic is published, the
 //! worker runs the next frame's refinement climb (`Estimator::refine_ahead`), so that it is not on
 //! the next scan's path to its estimate, unless the next image or scan is already waiting.
+//! A pair that has waited too long to meet `[daemon] update_deadline_ms` is shed before any work
+//! ([`Shedder`]).
 //! Samples move to the worker as they are; their payloads are never copied.
 //!
 //! The daemon joins the frame streams only once the worker has built its estimator for the camera
