@@ -293,6 +293,38 @@ fn frames_shed_hold_the_estimate_and_count_in_the_errors_not_the_times() {
     ]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("--process-every"));
+    // Every frame picked by the hash, but never two in a row: every other one.
+    let o = eval(&[
+        "--synthetic",
+        "1",
+        "--frames",
+        "7",
+        "--skip-percent",
+        "100",
+        "--out",
+        out.to_str().expect("utf-8"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("report.json")).expect("report"))
+            .expect("json");
+    let shed: Vec<bool> = report["frames"]
+        .as_array()
+        .expect("frames")
+        .iter()
+        .map(|f| f["state"] == "shed")
+        .collect();
+    assert_eq!(shed, [false, true, false, true, false, true, false]);
+    let o = eval(&[
+        "--synthetic",
+        "1",
+        "--skip-percent",
+        "101",
+        "--out",
+        out.to_str().expect("utf-8"),
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--skip-percent"));
 }
 
 /// Break one file of a fresh drive, run both offline tools on it (`calib-eval` and `kitti-replay`), and

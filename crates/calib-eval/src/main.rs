@@ -61,6 +61,11 @@ struct Args {
     /// (their records say `shed`, and count in the errors but not in the update times).
     #[arg(long, default_value_t = 1)]
     process_every: usize,
+    /// Skip about this percentage of the frames as well, picked by a fixed hash of the frame
+    /// number (the same frames in every run), never two in a row: frames lost here and there, as
+    /// a daemon under load loses them.
+    #[arg(long, default_value_t = 0)]
+    skip_percent: u64,
     /// Frames with projection overlays (default: first, a middle one, last).
     #[arg(long, value_delimiter = ',')]
     overlays: Option<Vec<usize>>,
@@ -98,6 +103,9 @@ fn run(args: Args) -> Result<()> {
     if args.process_every == 0 {
         bail!("--process-every must be at least 1");
     }
+    if args.skip_percent > 100 {
+        bail!("--skip-percent must be at most 100");
+    }
     let total = range.len() * args.loops;
     let drift = Drift::select(args.drift.as_deref(), args.paper_drift, total as u64)?;
     std::fs::create_dir_all(&args.out)
@@ -132,7 +140,10 @@ fn run(args: Args) -> Result<()> {
     for f in 0..total {
         let j = range.start + f % range.len();
         let d = drift.at(f as u64);
-        if f % args.process_every != 0 {
+        let after_shed = records
+            .last()
+            .is_some_and(|r: &FrameRecord| r.state == "shed");
+        if f % args.process_every != 0 || (!after_shed && skipped_by_hash(f, args.skip_percent)) {
             let Some(last) = records.last() else {
                 bail!("frame {f}: shed before any frame was processed");
             };
@@ -251,6 +262,15 @@ fn run(args: Args) -> Result<()> {
         plot_path.display()
     );
     Ok(())
+}
+
+/// Frame `f` among the `percent` % picked by a fixed hash (never frame 0).
+fn skipped_by_hash(f: usize, percent: u64) -> bool {
+    let h = (f as u64 + 1)
+        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        .rotate_left(17)
+        .wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    f > 0 && (h >> 40) % 100 < percent
 }
 
 /// A frame skipped whole: the estimator never sees it, and what it published last stands.
