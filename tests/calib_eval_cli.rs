@@ -13,6 +13,12 @@ fn scratch(name: &str) -> PathBuf {
     d
 }
 
+/// `OUT_DIR/report.json` as JSON.
+fn read_report(out: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(out.join("report.json")).expect("report.json"))
+        .expect("valid JSON")
+}
+
 fn eval(args: &[&str]) -> std::process::Output {
     Command::new(built("calib-eval", "bin", "calib-eval"))
         .args(args)
@@ -37,9 +43,7 @@ fn synthetic_run_writes_the_report_contract_and_plots() {
         out,
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let report: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(out_dir.join("report.json")).expect("report.json"))
-            .expect("valid JSON");
+    let report = read_report(&out_dir);
     let frames = report["frames"].as_array().expect("frames array");
     assert_eq!(frames.len(), 6);
     for (k, f) in frames.iter().enumerate() {
@@ -207,9 +211,7 @@ fn a_kitti_layout_drive_runs_and_loops() {
         out.to_str().expect("utf-8"),
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let report: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(out.join("report.json")).expect("report"))
-            .expect("json");
+    let report = read_report(&out);
     assert_eq!(report["frames"].as_array().map(Vec::len), Some(8));
     assert_eq!(report["frames"][4]["source"].as_str(), Some("0000000000"));
 }
@@ -233,9 +235,7 @@ fn frames_shed_hold_the_estimate_and_count_in_the_errors_not_the_times() {
         out.to_str().expect("utf-8"),
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let report: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(out.join("report.json")).expect("report"))
-            .expect("json");
+    let report = read_report(&out);
     let frames = report["frames"].as_array().expect("frames");
     assert_eq!(frames.len(), 9);
     let mut processed_times = Vec::new();
@@ -305,9 +305,7 @@ fn frames_shed_hold_the_estimate_and_count_in_the_errors_not_the_times() {
         out.to_str().expect("utf-8"),
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let report: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(out.join("report.json")).expect("report"))
-            .expect("json");
+    let report = read_report(&out);
     let shed: Vec<bool> = report["frames"]
         .as_array()
         .expect("frames")

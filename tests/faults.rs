@@ -39,6 +39,25 @@ fn synthetic_daemon(scene: &Scene, seed: u64, extra: &[&str]) -> calib_system_te
     scene.daemon("daemon.log", &initial, extra)
 }
 
+/// A daemon on the KITTI drive (`--reset`) that sheds frames past `deadline_ms`.
+fn shedding_daemon(
+    scene: &Scene,
+    drive: &std::path::Path,
+    deadline_ms: u32,
+) -> calib_system_tests::procs::Proc {
+    let toml = scene.path("daemon.toml");
+    std::fs::write(
+        &toml,
+        format!("[daemon]\nupdate_deadline_ms = {deadline_ms}\n"),
+    )
+    .expect("write");
+    scene.daemon(
+        "daemon.log",
+        drive,
+        &["--reset", "--config", toml.to_str().expect("utf-8")],
+    )
+}
+
 #[test]
 fn bad_frames_over_ipc_are_dropped_counted_and_named_and_the_daemon_keeps_going() {
     let _serial = serial();
@@ -394,13 +413,7 @@ fn under_a_cpu_hog_frames_are_dropped_and_counted_and_nothing_deadlocks() {
     let scene = Scene::new("hog");
     let latency = scene.path("latency.json");
     // Shedding on, so that it runs under a real load too.
-    let toml = scene.path("daemon.toml");
-    std::fs::write(&toml, "[daemon]\nupdate_deadline_ms = 100\n").expect("write");
-    let mut daemon = scene.daemon(
-        "daemon.log",
-        &drive,
-        &["--reset", "--config", toml.to_str().expect("utf-8")],
-    );
+    let mut daemon = shedding_daemon(&scene, &drive, 100);
     // Both cores busy beside the daemon.
     let hogs: Vec<_> = (0..2)
         .map(|_| {
@@ -456,13 +469,7 @@ fn with_a_deadline_no_frame_can_meet_every_other_frame_is_shed_and_estimates_sti
     let drive = kitti_drive();
     let scene = Scene::new("shed");
     let latency = scene.path("latency.json");
-    let toml = scene.path("daemon.toml");
-    std::fs::write(&toml, "[daemon]\nupdate_deadline_ms = 1\n").expect("write");
-    let mut daemon = scene.daemon(
-        "daemon.log",
-        &drive,
-        &["--reset", "--config", toml.to_str().expect("utf-8")],
-    );
+    let mut daemon = shedding_daemon(&scene, &drive, 1);
     let (mut listener, jsonl) = scene.listener("ext", &["--idle-exit", "3"]);
     // Scans with their images: each frame waits for its scan whole, where shedding decides (a scan
     // that comes after its image has been worked on is taken up the moment it comes, not shed).
@@ -479,18 +486,8 @@ fn with_a_deadline_no_frame_can_meet_every_other_frame_is_shed_and_estimates_sti
             "0",
         ],
     );
-    assert_eq!(
-        replay.wait(Duration::from_secs(60)),
-        Some(0),
-        "{}",
-        replay.log_text()
-    );
-    assert_eq!(
-        listener.wait(Duration::from_secs(60)),
-        Some(0),
-        "{}",
-        listener.log_text()
-    );
+    replay.succeeds(Duration::from_secs(60));
+    listener.succeeds(Duration::from_secs(60));
     daemon.interrupt();
     let c = counters(&latency);
     let n = |k: &str| c[k].as_u64().expect("counter");

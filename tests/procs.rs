@@ -116,6 +116,18 @@ impl Proc {
         nix::sys::signal::kill(nix::unistd::Pid::from_raw(self.pid()), sig).expect("kill");
     }
 
+    /// Wait for the process to end on its own with code 0; its log is the failure message.
+    pub fn succeeds(&mut self, timeout: Duration) {
+        let code = self.wait(timeout);
+        assert_eq!(
+            code,
+            Some(0),
+            "{} exit; log:\n{}",
+            self.name,
+            self.log_text()
+        );
+    }
+
     /// SIGINT, then wait for a clean exit (code 0).
     pub fn interrupt(&mut self) {
         self.signal(nix::sys::signal::Signal::SIGINT);

@@ -95,18 +95,8 @@ fn kitti_replay_through_the_sidecar_gives_the_offline_estimates() {
             "4",
         ],
     );
-    assert_eq!(
-        replay.wait(Duration::from_secs(120)),
-        Some(0),
-        "{}",
-        replay.log_text()
-    );
-    assert_eq!(
-        listener.wait(Duration::from_secs(60)),
-        Some(0),
-        "{}",
-        listener.log_text()
-    );
+    replay.succeeds(Duration::from_secs(120));
+    listener.succeeds(Duration::from_secs(60));
     daemon.interrupt();
     assert!(
         daemon.log_text().contains("capture time went backwards"),

@@ -1800,14 +1800,14 @@ fn shift_confirmed(
     newest_prefers(Stage::Fine) && newest_prefers(Stage::Coarse) && older_object()
 }
 
-/// A motion over `ratio` times its duration at the same velocity (screw interpolation's first order:
-/// scaled rotation vector and translation; the motions compared are a fraction of a second).
 /// The time a registration's motion spans, as a whole number of sweep periods (at least one): whole,
 /// so that the stamps' jitter leaves consecutive scans at exactly one period.
 fn motion_span_s(dt_s: f64, rate_hz: f64) -> f64 {
     (dt_s * rate_hz).round().max(1.0) / rate_hz
 }
 
+/// A motion over `ratio` times its duration at the same velocity (screw interpolation's first order:
+/// scaled rotation vector and translation; the motions compared are a fraction of a second).
 fn scaled(p: &Pose, ratio: f64) -> Pose {
     Pose::from_parts(
         (p.translation.vector * ratio).into(),

@@ -771,8 +771,9 @@ fn worker_loop(
             Some((camera, scan)) => {
                 let t_start = now_ns();
                 let early = ahead.take().filter(|a| a.camera == camera_key(&camera));
+                let image_done = early.is_some();
                 let waited_us = t_start.saturating_sub(scan.user_header().publish_stamp_ns) / 1000;
-                if !shedder.admit(waited_us, early.is_some()) {
+                if !shedder.admit(waited_us, image_done) {
                     tracing::debug!(
                         seq = scan.user_header().sequence,
                         waited_ms = waited_us / 1000,
@@ -781,7 +782,6 @@ fn worker_loop(
                     bump(counters, |c| c.shed_late += 1);
                     continue;
                 }
-                let image_done = early.is_some();
                 let _span =
                     tracing::debug_span!("features", seq = scan.user_header().sequence).entered();
                 let prepared = match early {
