@@ -518,14 +518,26 @@ pub enum LocalMapStatus {
         iterations: usize,
         step_m: f64,
         step_deg: f64,
-        /// NDT's motion departed from the previous scan's by a rotation of at least
-        /// `odometry_jump_deg`: `J = M_prev⁻¹ · M` (motions map a scan into the previous one's
-        /// coordinates). A LiDAR mount shift between the two scans looks like this; the extrinsic
-        /// after it is [`shifted_by_jump`].
-        jump: Option<Pose>,
+        /// NDT's motion departed from the vehicle's by a rotation of at least `odometry_jump_deg`.
+        jump: Option<MountJump>,
     },
     /// Started afresh (first frame, time jump, failed registration).
     Reset(ResetReason),
+}
+
+/// A LiDAR mount shift as the odometry saw it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MountJump {
+    /// `J = M_prev⁻¹ · M`: how NDT's motion departed from the vehicle's (motions map a scan into
+    /// the previous one's coordinates); the extrinsic after it is [`shifted_by_jump`].
+    pub pose: Pose,
+    /// The scans that saw the mount after it, this one included: 1, or 2–3 when it came in the
+    /// first two registrations after a reset and a later motion told which of them held it.
+    pub scans: usize,
+    /// The motions vouch for it: the image may only object to it (`odometry_trust_z`). Not for the
+    /// second registration's departure after a reset when nothing tells yet whether the first held
+    /// the jump instead (then this is its inverse): the image must confirm it on its own.
+    pub trusted: bool,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -670,6 +682,10 @@ pub struct Estimator {
     /// A jump the odometry saw that no frame confirmed yet, and the kept frames since it (its own
     /// included): tested again with the next frame (see `odometry_defer_frames`).
     pending_jump: Option<(Pose, usize)>,
+    /// One bit per recent search, the newest in bit 0: its frame was kept; it published a shift (a
+    /// change that may have taken a mount's move in: not a refinement's or the translation's).
+    kept_recent: u32,
+    shifted_recent: u32,
     image: ImageFeatures,
     local: LocalMap,
     /// `kept_frames + 1` slots: the spare receives the incoming frame, so a featureless frame never
@@ -762,6 +778,9 @@ impl Estimator {
                     max_gap_s: cfg.max_gap_s,
                     predicted: None,
                     jumped_last: false,
+                    unvouched: false,
+                    ambiguous: None,
+                    before_reset: None,
                     jump_rad: cfg.odometry_jump_deg.to_radians(),
                 },
                 scans,
@@ -792,6 +811,8 @@ impl Estimator {
             pending: None,
             shift_unconfirmed: false,
             pending_jump: None,
+            kept_recent: 0,
+            shifted_recent: 0,
             cfg,
         }
     }
@@ -826,7 +847,7 @@ impl Estimator {
             s.valid = false;
         }
         self.local.odometry.last_stamp = None;
-        self.local.odometry.predicted = None;
+        // The next scan restarts the odometry (no last stamp): its reset keeps the motion before it.
         self.local.odometry.ndt.clear_target();
     }
 
@@ -983,6 +1004,8 @@ impl Estimator {
             lidar,
             local_map,
         } = prepared;
+        self.kept_recent <<= 1;
+        self.shifted_recent <<= 1;
         let odometry_jump = match local_map {
             LocalMapStatus::Registered { jump, .. } => jump,
             LocalMapStatus::Reset(_) => {
@@ -1024,6 +1047,16 @@ impl Estimator {
         if nh + nv < self.cfg.min_points || image.segments_kept < self.cfg.min_segments {
             return report;
         }
+        self.kept_recent |= 1;
+        // A jump told late counts the kept frames among its scans; it is dropped when a shift was
+        // published on one of them (one that may have taken the mount's move in already).
+        let odometry_jump = odometry_jump.and_then(|j| {
+            let among = u32::MAX >> (32 - j.scans.clamp(1, 32) as u32);
+            (self.shifted_recent & among == 0).then_some(MountJump {
+                scans: (self.kept_recent & among).count_ones() as usize,
+                ..j
+            })
+        });
         // Past the frames that never enter the window: a climb run ahead stays for the next frame.
         let ahead = self.ahead.take();
         // Push: the spare becomes the newest frame; the evicted oldest becomes the spare.
@@ -1233,11 +1266,14 @@ impl Estimator {
         if report.update.is_none() && self.cfg.step_z > 0.0 && n > 1 {
             // The jump and the kept frames since it, this one included.
             let (jump, since) = match (odometry_jump, pending_jump) {
-                (Some(j), _) => (Some(j), 1),
-                (None, Some((j, c))) if c < m => (Some(j), c + 1),
+                (Some(j), _) => (Some((j.pose, j.trusted)), j.scans.min(m)),
+                (None, Some((j, c))) if c < m => (Some((j, true)), c + 1),
                 _ => (None, 1),
             };
-            let proposed = jump.map(|j| shifted_by_jump(&self.accepted, &j));
+            let proposed = jump.map(|(j, trusted)| Proposal {
+                pose: shifted_by_jump(&self.accepted, &j),
+                rival: (!trusted).then(|| shifted_by_jump(&self.accepted, &j.inverse())),
+            });
             // As many frames from before the jump as the window has older frames on the jump's own.
             let older = &kept[(m - since).saturating_sub(n - 1)..m - since];
             let hinted = proposed.and_then(|p| {
@@ -1251,7 +1287,8 @@ impl Estimator {
                     &bounds,
                 )
             });
-            if let (Some(j), None) = (jump, hinted)
+            // An untrusted jump is not retried: the next motion tells whether it was one.
+            if let (Some((j, true)), None) = (jump, hinted)
                 && since <= self.cfg.odometry_defer_frames
             {
                 self.pending_jump = Some((j, since));
@@ -1308,7 +1345,7 @@ impl Estimator {
                 );
                 match (source, proposed) {
                     (UpdateSource::OdometryJump, Some(p)) if self.cfg.refine_across_jumps => {
-                        carry = Some((p * self.accepted.inverse(), newest.len()));
+                        carry = Some((p.pose * self.accepted.inverse(), newest.len()));
                     }
                     _ => self.mount_frames = newest.len(),
                 }
@@ -1404,6 +1441,12 @@ impl Estimator {
         report.covariance = self.covariance;
         if let Some((l, newest)) = carry {
             self.carry_older_frames(&l, newest);
+        }
+        if report
+            .update
+            .is_some_and(|u| !matches!(u, UpdateSource::Refinement | UpdateSource::Translation))
+        {
+            self.shifted_recent |= 1;
         }
         report
     }
@@ -1836,6 +1879,15 @@ fn carried(published: &Pose, l: &Pose) -> Pose {
     published.inverse() * l.inverse() * published
 }
 
+/// An extrinsic the odometry proposes (the published one shifted by its jump), and where the jump's
+/// motions do not vouch for it ([`MountJump::trusted`]), the rival they leave open: the published
+/// one shifted by the jump's inverse (the registration before held it).
+#[derive(Clone, Copy)]
+struct Proposal {
+    pose: Pose,
+    rival: Option<Pose>,
+}
+
 /// A shift the odometry proposes (`hinted`): a rotation climb from it on the newest frame(s)' thin
 /// map (within `odometry_climb_deg`, or the wider `odometry_escape_deg` climb when those frames
 /// prefer it by `odometry_escape_z`), then the newest-frame tests at `odometry_z`. When they pass,
@@ -1848,9 +1900,10 @@ fn hinted_shift(
     newest: &[&WindowFrame],
     older: &[&WindowFrame],
     k: &Intrinsics,
-    hinted: &Pose,
+    proposal: &Proposal,
     bounds: &Bounds,
 ) -> Option<Pose> {
+    let hinted = &proposal.pose;
     let mut climb = |deg: f64| {
         let around = Bounds {
             start: *hinted,
@@ -1902,7 +1955,14 @@ fn hinted_shift(
             *hinted
         });
     }
-    if cfg.odometry_trust_z > 0.0 {
+    // An untrusted proposal is trusted where the newest frame prefers it to its rival as it would
+    // a proposal to the published extrinsic (the two are twice the jump apart: an image that cannot
+    // tell them apart cannot tell a jump from its inverse).
+    let trusted = proposal.rival.is_none_or(|rival| {
+        let (_, g, se) = window_gain(newest, k, hinted, &rival, Stage::Fine, cfg.alpha, 0.0);
+        g > cfg.odometry_z * se
+    });
+    if trusted && cfg.odometry_trust_z > 0.0 {
         let (_, g, se) = window_gain(
             newest,
             k,
@@ -2069,6 +2129,14 @@ struct Odometry {
     /// The last registration was a jump: the next one is taken as the vehicle's, whatever it is, so
     /// a turn that begins never leaves a stale prediction behind.
     jumped_last: bool,
+    /// `predicted` is the first motion after a reset, which no earlier one vouches for: a mount jump
+    /// in it would be taken for the vehicle's, and the next motion's departure from it for a jump.
+    unvouched: bool,
+    /// The first two motions after a reset, `(motion, dt)` each, when the second departed from the
+    /// first: one of them holds a jump, and the third tells which (the one it departs from).
+    ambiguous: Option<[(Pose, f64); 2]>,
+    /// The vehicle's motion before the last reset, the witness of the first two after it.
+    before_reset: Option<(Pose, f64)>,
     jump_rad: f64,
 }
 
@@ -2171,8 +2239,9 @@ impl Odometry {
         if let LocalMapStatus::Reset(_) = status {
             self.odom = Pose::identity();
             self.motion = Pose::identity();
-            self.predicted = None;
+            self.before_reset = self.predicted.take();
             self.jumped_last = false;
+            self.ambiguous = None;
         }
         self.last_stamp = Some(stamp_s);
         self.ndt.target_loaded();
@@ -2204,20 +2273,7 @@ impl Odometry {
                 self.motion = r.transform;
                 self.motion_dt_s = dt;
                 self.odom *= r.transform;
-                // Constant velocity over the time between the scans: a dropped frame doubles the
-                // motion, which is no jump.
-                let predicted = self.predicted.map(|(p, dt_p)| scaled(&p, dt / dt_p));
-                let departure = predicted.map(|p| p.inverse() * r.transform);
-                let jump = departure.filter(|j| {
-                    self.jump_rad > 0.0 && !self.jumped_last && j.rotation.angle() >= self.jump_rad
-                });
-                // A jump is the mount's, not the vehicle's: the next scan is compared to the motion
-                // before it. (De-skewing the jump's scan with that motion too, instead of NDT's,
-                // measured no better: 0.162° against 0.157° on protocol seeds 1–24.)
-                if jump.is_none() {
-                    self.predicted = Some((r.transform, dt));
-                }
-                self.jumped_last = jump.is_some();
+                let jump = self.departure(&r.transform, dt);
                 LocalMapStatus::Registered {
                     scans: 0,
                     match_ratio: r.match_ratio,
@@ -2231,6 +2287,90 @@ impl Odometry {
             Err(_) => LocalMapStatus::Reset(ResetReason::Registration),
         }
     }
+
+    /// Whether `motion` (over `dt`) departs from the vehicle's by a mount jump; updates the
+    /// prediction the next motion is compared with.
+    fn departure(&mut self, motion: &Pose, dt: f64) -> Option<MountJump> {
+        let this = (*motion, dt);
+        let jump = |pose, scans, trusted| MountJump {
+            pose,
+            scans,
+            trusted,
+        };
+        if let Some([first, second]) = self.ambiguous.take() {
+            // Told a scan or two late. Taking the second's departure for the jump sent a long run
+            // off by the step's inverse where the first held it (a mount step right after a replay
+            // seam with every other frame processed: seed 4 over 15 loops, 1.29° mean error).
+            let told = self.told_apart(&first, &second, &this);
+            // Neither: the vehicle's motion changed, and this one starts the comparisons afresh.
+            self.unvouched = told.is_none();
+            self.predicted = Some(this);
+            self.jumped_last = false;
+            return told.map(|(j, in_second)| jump(j, if in_second { 2 } else { 3 }, true));
+        }
+        let departed = self.predicted.map(|p| departs(&p, &this)).filter(|j| {
+            self.jump_rad > 0.0 && !self.jumped_last && j.rotation.angle() >= self.jump_rad
+        });
+        let witness = self.before_reset.take();
+        if let (Some(j), true, Some(first)) = (departed, self.unvouched, self.predicted) {
+            self.unvouched = false;
+            // The motion before the reset is the first witness: a vehicle's turn rate changes little
+            // over a short gap. (Not across a replay seam: on KITTI 0013 the drive's last motion
+            // and its first differ by 0.57° over 0.2 s.)
+            match witness.and_then(|w| self.told_apart(&first, &this, &w)) {
+                // This one held it: told on its own frame, as where the prediction was vouched for.
+                Some((_, true)) => {}
+                Some((j, false)) => {
+                    self.predicted = Some(this);
+                    return Some(jump(j, 2, true));
+                }
+                // Proposed to the image, which must confirm it alone; the next motion tells.
+                None => {
+                    self.ambiguous = Some([first, this]);
+                    return Some(jump(j, 1, false));
+                }
+            }
+        }
+        // A jump is the mount's, not the vehicle's: the next scan is compared to the motion before
+        // it. (De-skewing the jump's scan with that motion too, instead of NDT's, measured no
+        // better: 0.162° against 0.157° on protocol seeds 1–24.)
+        if departed.is_none() {
+            // The first motion after a reset is vouched for by none; the ones after by their
+            // predecessors.
+            self.unvouched = self.predicted.is_none();
+            if self.unvouched {
+                self.before_reset = witness;
+            }
+            self.predicted = Some(this);
+        }
+        self.jumped_last = departed.is_some();
+        departed.map(|j| jump(j, 1, true))
+    }
+
+    /// Which of two motions after a reset, the second departing from the first, held a mount
+    /// jump, by a third the vehicle's motion agrees with: the jump, and whether the second held it.
+    fn told_apart(
+        &self,
+        first: &(Pose, f64),
+        second: &(Pose, f64),
+        witness: &(Pose, f64),
+    ) -> Option<(Pose, bool)> {
+        let off = |m: &(Pose, f64)| departs(m, witness).rotation.angle();
+        let (off_first, off_second) = (off(first), off(second));
+        if off_second < self.jump_rad && off_second <= off_first {
+            Some((departs(second, first), false))
+        } else if off_first < self.jump_rad {
+            Some((departs(first, second), true))
+        } else {
+            None
+        }
+    }
+}
+
+/// How a motion `(pose, dt)` departs from another's at the same velocity, `J = M_from⁻¹ · M` over
+/// the later one's time: a dropped frame doubles the motion, which is no jump.
+fn departs(from: &(Pose, f64), to: &(Pose, f64)) -> Pose {
+    scaled(&from.0, to.1 / from.1).inverse() * to.0
 }
 
 #[cfg(test)]
@@ -2271,6 +2411,76 @@ mod tests {
         // Never less than one.
         assert_eq!(motion_span_s(0.01, 10.0), 1.0 / 10.0);
         assert_eq!(motion_span_s(0.4, 5.0), 2.0 / 5.0);
+    }
+
+    #[test]
+    fn after_a_reset_a_witness_tells_which_of_two_motions_held_the_jump() {
+        use crate::geometry::delta_pose;
+        let odometry = || Odometry {
+            ndt: Ndt::new(NdtConfig::default()),
+            odom: Pose::identity(),
+            motion: Pose::identity(),
+            motion_dt_s: 0.0,
+            last_stamp: None,
+            max_gap_s: 0.5,
+            predicted: None,
+            jumped_last: false,
+            unvouched: false,
+            ambiguous: None,
+            before_reset: None,
+            jump_rad: 0.4f64.to_radians(),
+        };
+        let d = 0.5f64.to_radians();
+        let jump = delta_pose(&Delta::new(d, -d, d, 0.0, 0.0, 0.0));
+        let drive = delta_pose(&Delta::new(0.0, 0.1f64.to_radians(), 0.0, 0.02, 0.0, 1.0));
+        let turn = delta_pose(&Delta::new(0.0, 2f64.to_radians(), 0.0, 0.02, 0.0, 1.0));
+        // The jump `inverse` or not, told `scans` scans after it, trusted or not.
+        let told = |seen: Option<MountJump>, inverse: bool, scans: usize, trusted: bool| {
+            let want = if inverse { jump.inverse() } else { jump };
+            seen.is_some_and(|j| {
+                j.scans == scans
+                    && j.trusted == trusted
+                    && (j.pose * want.inverse()).rotation.angle() < 1e-9
+            })
+        };
+        // Without a witness from before the reset (the first scans of a run): the jump in the
+        // first motion after it, in the second, and a third that agrees with neither (the vehicle
+        // turned). The second's departure goes to the image untrusted, and the third tells.
+        for (motions, in_first, scans) in [
+            ([drive * jump, drive, drive], true, Some(3)),
+            ([drive, drive * jump, drive], false, Some(2)),
+            ([drive * jump, drive, turn], true, None),
+        ] {
+            let mut o = odometry();
+            let seen: Vec<_> = motions.iter().map(|m| o.departure(m, 0.1)).collect();
+            assert_eq!(seen[0], None);
+            assert!(told(seen[1], in_first, 1, false), "{seen:?}");
+            match scans {
+                Some(scans) => assert!(told(seen[2], false, scans, true), "{seen:?}"),
+                None => assert_eq!(seen[2], None),
+            }
+        }
+        // With the vehicle's motion before the reset as the witness, told on the second.
+        for (motions, scans) in [([drive * jump, drive], 2), ([drive, drive * jump], 1)] {
+            let mut o = odometry();
+            o.before_reset = Some((drive, 0.1));
+            let seen: Vec<_> = motions.iter().map(|m| o.departure(m, 0.1)).collect();
+            assert_eq!(seen[0], None);
+            assert!(told(seen[1], false, scans, true), "{seen:?}");
+            // And the next motion, the vehicle's, is no jump.
+            assert_eq!(o.departure(&drive, 0.1), None);
+        }
+        // Once a motion vouches for the prediction, a jump is told on its own frame, and the one
+        // after it is the vehicle's.
+        let mut o = odometry();
+        let seen: Vec<_> = [drive, drive, drive * jump, drive, drive]
+            .iter()
+            .map(|m| o.departure(m, 0.1))
+            .collect();
+        assert!(told(seen[2], false, 1, true), "{seen:?}");
+        for s in [0, 1, 3, 4] {
+            assert_eq!(seen[s], None, "motion {s}: {seen:?}");
+        }
     }
 
     #[test]
@@ -2353,30 +2563,31 @@ mod tests {
             // A true jump: the published extrinsic is 0.5° per axis off the new mount and the
             // odometry proposes the truth. (Older frames saw the same mount here, so only the
             // newest frame's preference can pass the proposal: the trust path.)
-            let taken = hinted_shift(
-                &mut est.searcher,
-                &cfg,
-                newest,
-                older,
-                &k,
-                &truth,
-                &bounds(off),
-            );
+            let mut hinted = |pose: Pose, rival: Option<Pose>, published: Pose| {
+                hinted_shift(
+                    &mut est.searcher,
+                    &cfg,
+                    newest,
+                    older,
+                    &k,
+                    &Proposal { pose, rival },
+                    &bounds(published),
+                )
+            };
+            let taken = hinted(truth, None, off);
             assert_eq!(taken.is_some(), trust_z > 0.0, "trust_z {trust_z}");
             if let Some(t) = taken {
                 assert!(PoseError::between(&t, &truth).max_axis_deg() < 1e-9);
             }
+            // Untrusted (the motions leave open that the jump was the inverse): trusted only where
+            // the newest frame tells the proposal from its rival, twice the jump away.
+            let rival = delta_pose(&Delta::new(d, -d, d, 0.0, 0.0, 0.0)) * off;
+            let told = hinted(truth, Some(rival), off);
+            assert_eq!(told, taken, "trust_z {trust_z}");
+            assert_eq!(hinted(truth, Some(truth), off), None, "trust_z {trust_z}");
             // A false jump (the vehicle's): the proposal is 0.5° per axis off a correct extrinsic,
             // and the newest frame prefers the published one by far.
-            let refused = hinted_shift(
-                &mut est.searcher,
-                &cfg,
-                newest,
-                older,
-                &k,
-                &off,
-                &bounds(truth),
-            );
+            let refused = hinted(off, None, truth);
             assert!(refused.is_none(), "trust_z {trust_z}: took {refused:?}");
         }
     }

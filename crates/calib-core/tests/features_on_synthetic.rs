@@ -322,7 +322,8 @@ fn a_lidar_mount_jump_is_seen_by_the_odometry_and_carried_into_the_extrinsic() {
         };
         if i == 4 {
             let j = jump.expect("the mount jump is seen on its own frame");
-            let carried = calib_core::estimator::shifted_by_jump(&world.t_cam_lidar, &j);
+            assert_eq!((j.scans, j.trusted), (1, true));
+            let carried = calib_core::estimator::shifted_by_jump(&world.t_cam_lidar, &j.pose);
             let e = calib_core::geometry::pose_delta(&(carried * t_after.inverse()));
             // NDT on the synthetic street (ground removed, few structures) is looser than on KITTI,
             // where the carried extrinsic of 30 protocol steps was within 0.14° per axis (mean 0.03°).
@@ -338,6 +339,76 @@ fn a_lidar_mount_jump_is_seen_by_the_odometry_and_carried_into_the_extrinsic() {
             assert!(
                 jump.is_none(),
                 "frame {i}: a jump where the mount held: {jump:?}"
+            );
+        }
+    }
+}
+
+#[test]
+fn a_mount_jump_right_after_a_reset_is_told_apart_by_a_witness() {
+    let world = SyntheticWorld::new(1);
+    let d = 0.5f64.to_radians();
+    let step = calib_core::geometry::delta_pose(&Delta::new(d, -d, d, 0.0, 0.0, 0.0));
+    let t_after = step * world.t_cam_lidar;
+    // The first registration after a reset has no motion to compare with: a jump in it, or in
+    // the second, shows only as the second departing from the first (before the witness, a jump
+    // in the first was proposed on the second, inverted). The witness is the motion before the
+    // reset where there was one (a seam: time going backwards at frame 4), else the third
+    // registration (the run's start), and the second's departure goes to the image untrusted.
+    for (replay, reset_at) in [
+        (&[0usize, 1, 2, 3, 4][..], 0usize),
+        (&[0, 1, 2, 3, 0, 1, 2, 3][..], 4),
+    ] {
+        for first_moved in [1usize, 2] {
+            let mut est = Estimator::new(
+                EstimatorConfig::default(),
+                world.intrinsics,
+                world.t_cam_lidar,
+            );
+            let moved_at = reset_at + first_moved;
+            let mut jumps = Vec::new();
+            for (n, &i) in replay.iter().enumerate() {
+                let f = world.frame(i);
+                let mut scan = f.scan.clone();
+                if n >= moved_at {
+                    calib_datasets::drift::apply_drift(&mut scan, &world.t_cam_lidar, &step);
+                }
+                let r = est
+                    .update(
+                        &f.image.view(),
+                        &ScanView { points: &scan },
+                        i as f64 * 0.1,
+                        n as u64,
+                    )
+                    .expect("frame");
+                if let calib_core::LocalMapStatus::Registered { jump: Some(j), .. } = r.local_map {
+                    jumps.push((n, j));
+                }
+            }
+            let case = format!("reset at frame {reset_at}, mount moved at {moved_at}");
+            let told_at = if reset_at == 0 { 3 } else { reset_at + 2 };
+            // Told on `told_at`, trusted, with the scans from the mount's move to it.
+            let mut expected = vec![(told_at, told_at + 1 - moved_at, true)];
+            if reset_at == 0 {
+                expected.insert(0, (2, 1, false));
+            }
+            assert_eq!(
+                jumps
+                    .iter()
+                    .map(|(n, j)| (*n, j.scans, j.trusted))
+                    .collect::<Vec<_>>(),
+                expected,
+                "{case}"
+            );
+            let told = jumps.last().expect("a jump").1;
+            let carried = calib_core::estimator::shifted_by_jump(&world.t_cam_lidar, &told.pose);
+            let e = calib_core::geometry::pose_delta(&(carried * t_after.inverse()));
+            let (left, held) = (e.fixed_rows::<3>(0).norm(), 3f64.sqrt() * d);
+            assert!(
+                left < 0.5 * held,
+                "{case}: carried extrinsic {:.3}° from the truth, the held one {:.3}°",
+                left.to_degrees(),
+                held.to_degrees()
             );
         }
     }

@@ -183,7 +183,7 @@ fn run(args: Args) -> Result<()> {
         // What the odometry proposed when it saw the mount jump: the held estimate moved by the jump.
         let proposal_err = match rep.local_map {
             LocalMapStatus::Registered { jump: Some(j), .. } => Some(
-                PoseError::between(&shifted_by_jump(&held, &j), &truth)
+                PoseError::between(&shifted_by_jump(&held, &j.pose), &truth)
                     .rot_deg
                     .to_vec(),
             ),
