@@ -10,6 +10,7 @@ pub mod estimator;
 pub mod geometry;
 pub mod image_features;
 pub mod lidar_features;
+pub mod local_map;
 pub mod lsd;
 pub mod ndt;
 pub mod score;

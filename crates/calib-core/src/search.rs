@@ -577,8 +577,7 @@ impl Searcher {
     }
 
     /// Levinson & Thrun's F_c: the share of the 728 neighbours at `steps` that score lower than
-    /// `center`, plus a quadratic fit of those 729 scores (the neighbour scores stay in the searcher
-    /// for [`Searcher::covariance`]).
+    /// `center`, plus a quadratic fit of those 729 scores for the covariance (`Searcher::fit`).
     pub fn neighbourhood(
         &mut self,
         frames: &[&WindowFrame],

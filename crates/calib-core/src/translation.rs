@@ -2,7 +2,7 @@
 //! ±10 cm, but the mount's translation barely changes, so the evidence of many frames adds up.
 //!
 //! Every frame scores its own points at a ball of translations around the initial extrinsic's (the
-//! rotation turned along, see [`compensation`]); the scores of the last `rows` frames are kept, and
+//! rotation turned along, see `compensation`); the scores of the last `rows` frames are kept, and
 //! the best cell over them is proposed once the frames prefer it to the published translation by a
 //! paired margin.
 
