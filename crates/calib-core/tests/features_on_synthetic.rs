@@ -290,6 +290,47 @@ fn invalid_scans_are_refused_without_changing_state() {
     );
 }
 
+/// The local-map status of each frame of `replay` (frames of the street, each stamped as its own
+/// frame at 10 Hz), the LiDAR mount turned by `step` from the `moved_at`-th of them on.
+fn statuses_with_a_mount_step(
+    est: &mut Estimator,
+    world: &SyntheticWorld,
+    replay: &[usize],
+    moved_at: usize,
+    step: &calib_core::Pose,
+) -> Vec<calib_core::LocalMapStatus> {
+    replay
+        .iter()
+        .enumerate()
+        .map(|(n, &i)| {
+            let f = world.frame(i);
+            let mut scan = f.scan.clone();
+            if n >= moved_at {
+                calib_datasets::drift::apply_drift(&mut scan, &world.t_cam_lidar, step);
+            }
+            est.update(
+                &f.image.view(),
+                &ScanView { points: &scan },
+                i as f64 * 0.1,
+                n as u64,
+            )
+            .expect("frame")
+            .local_map
+        })
+        .collect()
+}
+
+/// How far the calibration carried by the jump lands from the extrinsic after the mount's step
+/// (`[rx, ry, rz, tx, ty, tz]`).
+fn carried_off_truth(
+    world: &SyntheticWorld,
+    jump: &calib_core::estimator::MountJump,
+    t_after: &calib_core::Pose,
+) -> nalgebra::Vector6<f64> {
+    let carried = calib_core::estimator::shifted_by_jump(&world.t_cam_lidar, &jump.pose);
+    calib_core::geometry::pose_delta(&(carried * t_after.inverse()))
+}
+
 #[test]
 fn a_lidar_mount_jump_is_seen_by_the_odometry_and_carried_into_the_extrinsic() {
     let world = SyntheticWorld::new(1);
@@ -302,29 +343,17 @@ fn a_lidar_mount_jump_is_seen_by_the_odometry_and_carried_into_the_extrinsic() {
     let d = 0.5f64.to_radians();
     let step = calib_core::geometry::delta_pose(&Delta::new(d, -d, d, 0.0, 0.0, 0.0));
     let t_after = step * world.t_cam_lidar;
-    for i in 0..7 {
-        let f = world.frame(i);
-        let mut scan = f.scan.clone();
-        if i >= 4 {
-            calib_datasets::drift::apply_drift(&mut scan, &world.t_cam_lidar, &step);
-        }
-        let r = est
-            .update(
-                &f.image.view(),
-                &ScanView { points: &scan },
-                i as f64 * 0.1,
-                i as u64,
-            )
-            .expect("frame");
-        let calib_core::LocalMapStatus::Registered { jump, .. } = r.local_map else {
-            assert_eq!(i, 0, "frame {i} not registered: {:?}", r.local_map);
+    let replay: Vec<usize> = (0..7).collect();
+    let statuses = statuses_with_a_mount_step(&mut est, &world, &replay, 4, &step);
+    for (i, status) in statuses.into_iter().enumerate() {
+        let calib_core::LocalMapStatus::Registered { jump, .. } = status else {
+            assert_eq!(i, 0, "frame {i} not registered: {status:?}");
             continue;
         };
         if i == 4 {
             let j = jump.expect("the mount jump is seen on its own frame");
             assert_eq!((j.scans, j.trusted), (1, true));
-            let carried = calib_core::estimator::shifted_by_jump(&world.t_cam_lidar, &j.pose);
-            let e = calib_core::geometry::pose_delta(&(carried * t_after.inverse()));
+            let e = carried_off_truth(&world, &j, &t_after);
             // NDT on the synthetic street (ground removed, few structures) is looser than on KITTI,
             // where the carried extrinsic of 30 protocol steps was within 0.14° per axis (mean 0.03°).
             let (left, held) = (e.fixed_rows::<3>(0).norm(), 3f64.sqrt() * d);
@@ -366,25 +395,17 @@ fn a_mount_jump_right_after_a_reset_is_told_apart_by_a_witness() {
                 world.t_cam_lidar,
             );
             let moved_at = reset_at + first_moved;
-            let mut jumps = Vec::new();
-            for (n, &i) in replay.iter().enumerate() {
-                let f = world.frame(i);
-                let mut scan = f.scan.clone();
-                if n >= moved_at {
-                    calib_datasets::drift::apply_drift(&mut scan, &world.t_cam_lidar, &step);
-                }
-                let r = est
-                    .update(
-                        &f.image.view(),
-                        &ScanView { points: &scan },
-                        i as f64 * 0.1,
-                        n as u64,
-                    )
-                    .expect("frame");
-                if let calib_core::LocalMapStatus::Registered { jump: Some(j), .. } = r.local_map {
-                    jumps.push((n, j));
-                }
-            }
+            let jumps: Vec<_> =
+                statuses_with_a_mount_step(&mut est, &world, replay, moved_at, &step)
+                    .into_iter()
+                    .enumerate()
+                    .filter_map(|(n, status)| match status {
+                        calib_core::LocalMapStatus::Registered { jump: Some(j), .. } => {
+                            Some((n, j))
+                        }
+                        _ => None,
+                    })
+                    .collect();
             let case = format!("reset at frame {reset_at}, mount moved at {moved_at}");
             let told_at = if reset_at == 0 { 3 } else { reset_at + 2 };
             // Told on `told_at`, trusted, with the scans from the mount's move to it.
@@ -401,8 +422,7 @@ fn a_mount_jump_right_after_a_reset_is_told_apart_by_a_witness() {
                 "{case}"
             );
             let told = jumps.last().expect("a jump").1;
-            let carried = calib_core::estimator::shifted_by_jump(&world.t_cam_lidar, &told.pose);
-            let e = calib_core::geometry::pose_delta(&(carried * t_after.inverse()));
+            let e = carried_off_truth(&world, &told, &t_after);
             let (left, held) = (e.fixed_rows::<3>(0).norm(), 3f64.sqrt() * d);
             assert!(
                 left < 0.5 * held,
