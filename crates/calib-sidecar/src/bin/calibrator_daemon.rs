@@ -61,15 +61,15 @@ struct Args {
     #[arg(long)]
     initial_extrinsic: Option<PathBuf>,
     /// Persisted state (the last accepted extrinsic, written atomically on every accept, restored at
-    /// start). Default: $XDG_STATE_HOME/calib-sidecar/<prefix>.state, else
-    /// ~/.local/state/calib-sidecar/<prefix>.state.
+    /// start). Default: `$XDG_STATE_HOME/calib-sidecar/PREFIX.state`, else
+    /// `~/.local/state/calib-sidecar/PREFIX.state`.
     #[arg(long)]
     state: Option<PathBuf>,
     /// Ignore the persisted state and start from --initial-extrinsic.
     #[arg(long)]
     reset: bool,
-    /// TOML tunables: [daemon] pair_tolerance_ms, input_timeout_ms, parent_frame, child_frame;
-    /// [estimator] the keys of calib-eval --set.
+    /// TOML tunables: a `[daemon]` table (pair_tolerance_ms, input_timeout_ms, update_deadline_ms,
+    /// parent_frame, child_frame) and an `[estimator]` table (the keys of calib-eval --set).
     #[arg(long)]
     config: Option<PathBuf>,
     /// Write per-stage latency percentiles and counters as JSON here on exit.
