@@ -675,14 +675,24 @@ impl Searcher {
                 idx += 1;
             }
         }
+        // The residual over the scored poses alone, against the terms they determine: a pose not
+        // scored holds the centre's score as a placeholder, and its misfit would be the surface's
+        // own fall-off counted as noise (26 of every 27 poses when the translation is frozen).
         let mut ss = 0.0;
-        for (f, &s) in self.features.iter().zip(all.iter()) {
+        let mut determined = [false; 28];
+        for ((f, &s), &u) in self.features.iter().zip(all.iter()).zip(used.iter()) {
+            if !u {
+                continue;
+            }
             let pred: f64 = f.iter().zip(coef.iter()).map(|(a, b)| a * b).sum();
             ss += (pred - s).powi(2);
+            for (d, &fj) in determined.iter_mut().zip(f.iter()) {
+                *d |= fj != 0.0;
+            }
         }
-        let sigma = (ss / (729.0 - 28.0))
-            .sqrt()
-            .max(1e-6 * center_score.abs().max(1e-3));
+        let terms = determined.iter().filter(|&&d| d).count();
+        let dof = n_used.saturating_sub(terms).max(1) as f64;
+        let sigma = (ss / dof).sqrt().max(1e-6 * center_score.abs().max(1e-3));
         let scale = Vector6::new(
             steps.rot,
             steps.rot,
@@ -944,5 +954,50 @@ mod tests {
             "F_c 0.57° off: {}",
             off.fraction_lower
         );
+    }
+
+    #[test]
+    fn a_sharper_score_surface_gives_a_tighter_covariance_whatever_the_unscored_poses_hold() {
+        // The detection's neighbourhood scores the 26 rotation neighbours only. A paraboloid plus a
+        // fixed ripple there: the fit's residual is the ripple's, whatever the curvature, so four
+        // times the curvature must give about a quarter of the variance (not exactly: the ripple
+        // bends the fitted curvature a little too). Counting the unscored poses' placeholders as
+        // residual made the variance follow the surface's fall-off instead (a ratio near 1).
+        let steps = Steps::deg_m(0.2, 1.0);
+        let fit = |curvature: f64, placeholder: f64| {
+            let mut s = Searcher::new();
+            let mut mask = [false; NEIGHBOURS];
+            for (i, (o, (score, scored))) in s
+                .offsets
+                .iter()
+                .zip(s.scores.iter_mut().zip(mask.iter_mut()))
+                .enumerate()
+            {
+                if o[3..] == [0, 0, 0] {
+                    let r2: f64 = o[..3].iter().map(|&v| f64::from(v).powi(2)).sum();
+                    let ripple = 1e-3 * ((i * 7919) % 13) as f64 / 13.0;
+                    *score = 1.0 - 0.5 * curvature * r2 + ripple;
+                    *scored = true;
+                } else {
+                    *score = placeholder;
+                }
+            }
+            s.fit(1.0, steps, &mask)
+        };
+        let (wide, sharp, other_placeholder) = (fit(0.01, 1.0), fit(0.04, 1.0), fit(0.01, 0.3));
+        for i in 0..3 {
+            let ratio = wide[(i, i)] / sharp[(i, i)];
+            assert!(
+                (3.5..4.5).contains(&ratio),
+                "axis {i}: variance ratio {ratio}"
+            );
+            assert!(
+                (wide[(i, i)] - other_placeholder[(i, i)]).abs() <= 1e-9 * wide[(i, i)],
+                "axis {i}: {} against {}",
+                wide[(i, i)],
+                other_placeholder[(i, i)]
+            );
+            assert!(wide[(i, i)].sqrt() < 1f64.to_radians());
+        }
     }
 }
