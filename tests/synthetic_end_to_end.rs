@@ -37,7 +37,7 @@ fn a_one_degree_mount_shift_about_every_axis_is_corrected() {
         finals.push(last);
     }
     let mean = finals.iter().sum::<f64>() / finals.len() as f64;
-    // Measured: 0.08°, 0.18°, 0.10° (see README).
+    eprintln!("final largest-axis errors, seeds 1-3: {finals:.3?}");
     assert!(
         mean < 0.2,
         "mean final error {mean:.3}° over seeds (finals {finals:?})"
