@@ -164,6 +164,36 @@ impl Drift {
     }
 }
 
+impl Drift {
+    /// Another schedule than the paper's, for checking what was not tuned on it
+    /// (`--axis-drift SEED`): the paper's start (1° about each axis with random signs, 5 cm in a
+    /// random direction), then every 10 frames 0.5° about one axis picked at random, with a random
+    /// sign.
+    pub fn one_axis_steps(seed: u64, frames: u64) -> Self {
+        // A stream of its own: the same seed as a paper protocol gives another start.
+        let mut rng = SplitMix(seed ^ 0xA5A5_0F0F_5A5A_F0F0);
+        let sign = |rng: &mut SplitMix| if rng.next_u64() & 1 == 0 { 1.0 } else { -1.0 };
+        let r = 1f64.to_radians();
+        let (s0, s1, s2) = (sign(&mut rng), sign(&mut rng), sign(&mut rng));
+        let mut dir = nalgebra::Vector3::new(0.0, 0.0, 0.0);
+        while dir.norm() < 0.1 {
+            dir = nalgebra::Vector3::new(rng.unit() - 0.5, rng.unit() - 0.5, rng.unit() - 0.5);
+        }
+        let t = dir.normalize() * 0.05;
+        let mut d = delta_pose(&Delta::new(s0 * r, s1 * r, s2 * r, t.x, t.y, t.z));
+        let mut events = vec![(0, d)];
+        let mut f = 10;
+        while f < frames {
+            let mut w = [0.0; 3];
+            w[(rng.next_u64() % 3) as usize] = sign(&mut rng) * 0.5f64.to_radians();
+            d = delta_pose(&Delta::new(w[0], w[1], w[2], 0.0, 0.0, 0.0)) * d;
+            events.push((f, d));
+            f += 10;
+        }
+        Drift { events }
+    }
+}
+
 /// SplitMix64: a few lines of seeded randomness for the drift protocol and the synthetic world.
 #[derive(Clone, Debug)]
 pub struct SplitMix(pub u64);

@@ -3,11 +3,13 @@
 pub mod drift;
 pub mod error;
 pub mod kitti;
+pub mod rings;
 pub mod source;
 pub mod synthetic;
 
 pub use drift::{Drift, DriftTransform, apply_drift};
 pub use error::ReadError;
 pub use kitti::{Calibration, Image, RawDrive};
+pub use rings::{keep_rings, kept_ring_indices};
 pub use source::{Frame, FrameSource, KITTI_IMAGE_DELAY_S, SourceError, parse_frame_range};
 pub use synthetic::SyntheticWorld;

@@ -11,7 +11,7 @@ use anyhow::{Context, Result, bail};
 use calib_core::estimator::shifted_by_jump;
 use calib_core::geometry::{PoseError, pose_to_row_major};
 use calib_core::{Estimator, EstimatorConfig, LocalMapStatus, ScanView};
-use calib_datasets::{Drift, FrameSource, apply_drift};
+use calib_datasets::{Drift, FrameSource, apply_drift, keep_rings};
 use clap::Parser;
 
 use report::{FrameRecord, Report, Summary};
@@ -41,6 +41,10 @@ struct Args {
     /// OUT_DIR/drift.json.
     #[arg(long)]
     paper_drift: Option<u64>,
+    /// Generate another schedule with this seed: the paper's start, then 0.5° about one random
+    /// axis every 10 frames (`Drift::one_axis_steps`). Written to OUT_DIR/drift.json.
+    #[arg(long, conflicts_with_all = ["drift", "paper_drift"])]
+    axis_drift: Option<u64>,
     /// Output folder for report.json, plots and overlays.
     #[arg(long)]
     out: PathBuf,
@@ -66,6 +70,10 @@ struct Args {
     /// a daemon under load loses them.
     #[arg(long, default_value_t = 0)]
     skip_percent: u64,
+    /// Keep every K-th ring of each KITTI scan (2: the HDL-64E as a 32-beam LiDAR, 4: as a 16-beam
+    /// one), found from the scan order.
+    #[arg(long, default_value_t = 1)]
+    keep_rings: usize,
     /// Frames with projection overlays (default: first, a middle one, last).
     #[arg(long, value_delimiter = ',')]
     overlays: Option<Vec<usize>>,
@@ -81,6 +89,8 @@ fn main() {
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .with_writer(std::io::stderr)
+        // Colour only for a person at a terminal: a log file or pipe gets plain text.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     if let Err(e) = run(Args::parse()) {
         eprintln!("calib-eval: error: {e:#}");
@@ -103,14 +113,20 @@ fn run(args: Args) -> Result<()> {
     if args.process_every == 0 {
         bail!("--process-every must be at least 1");
     }
+    if args.keep_rings == 0 {
+        bail!("--keep-rings must be at least 1");
+    }
     if args.skip_percent > 100 {
         bail!("--skip-percent must be at most 100");
     }
     let total = range.len() * args.loops;
-    let drift = Drift::select(args.drift.as_deref(), args.paper_drift, total as u64)?;
+    let drift = match args.axis_drift {
+        Some(seed) => Drift::one_axis_steps(seed, total as u64),
+        None => Drift::select(args.drift.as_deref(), args.paper_drift, total as u64)?,
+    };
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
-    if args.paper_drift.is_some() {
+    if args.paper_drift.is_some() || args.axis_drift.is_some() {
         let p = args.out.join("drift.json");
         std::fs::write(&p, drift.to_json()).with_context(|| format!("writing {}", p.display()))?;
     }
@@ -158,6 +174,9 @@ fn run(args: Args) -> Result<()> {
             continue;
         }
         let mut frame = source.load(j)?;
+        if args.keep_rings > 1 {
+            frame.scan = keep_rings(&frame.scan, args.keep_rings);
+        }
         apply_drift(&mut frame.scan, &t_calib, &d);
         let truth = d * t_calib;
         let t0 = Instant::now();
@@ -227,6 +246,7 @@ fn run(args: Args) -> Result<()> {
             stage: rep.stage.name().to_string(),
             updated: rep.update.is_some(),
             update: rep.update.map(|u| u.name().to_string()),
+            miscalibrated: rep.miscalibrated,
             replaced_rot_err_mean_deg: replaced,
             odometry_proposal_rot_err_deg: proposal_err,
             update_ms,
@@ -291,6 +311,7 @@ fn shed_record(
         state: "shed".into(),
         updated: false,
         update: None,
+        miscalibrated: false,
         replaced_rot_err_mean_deg: None,
         odometry_proposal_rot_err_deg: None,
         update_ms: 0.0,

@@ -7,6 +7,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use calib_core::geometry::pose_to_row_major;
+use calib_datasets::kept_ring_indices;
 use calib_datasets::kitti::{check_velodyne_bin, velodyne_point};
 use calib_datasets::{Drift, DriftTransform, FrameSource};
 use calib_ipc::producer::{GroundTruthPublisher, ProducerConfig, SensorProducer};
@@ -60,6 +61,10 @@ struct Args {
     /// no-input timeout.
     #[arg(long, default_value_t = 0.5)]
     lead_in: f64,
+    /// Keep every K-th ring of each KITTI scan (2: the HDL-64E as a 32-beam LiDAR, 4: as a 16-beam
+    /// one), found from the scan order.
+    #[arg(long, default_value_t = 1)]
+    keep_rings: usize,
     /// Scan capacity of the LiDAR publisher (shared memory is sized for it at start).
     #[arg(long, default_value_t = 150_000)]
     max_scan_points: usize,
@@ -119,6 +124,9 @@ fn run(args: Args) -> Result<()> {
     let scan_lag = parse_scan_lag(&args.scan_lag)?;
     if args.loops == 0 {
         bail!("--loops must be at least 1");
+    }
+    if args.keep_rings == 0 {
+        bail!("--keep-rings must be at least 1");
     }
     let (source, range) = FrameSource::select(
         args.kitti_raw.as_deref(),
@@ -259,10 +267,13 @@ fn run(args: Args) -> Result<()> {
                     .with_context(|| format!("reading {}", files.scan.display()))?;
                 let n = check_velodyne_bin(&bytes)
                     .map_err(|e| anyhow::anyhow!("{}: {e}", files.scan.display()))?;
+                let kept = kept_ring_indices(n, |i| velodyne_point(&bytes, i), args.keep_rings);
                 sleep_until(image_due + lag);
                 // Parsed, drifted and written into shared memory in one pass.
                 producer
-                    .publish_scan_with(n, stamp_ns, |i| m.apply(velodyne_point(&bytes, i)))
+                    .publish_scan_with(kept.len(), stamp_ns, |i| {
+                        m.apply(velodyne_point(&bytes, kept[i] as usize))
+                    })
                     .with_context(|| format!("{}", files.scan.display()))?;
             }
             (FrameSource::Synthetic { .. }, frame) => {
