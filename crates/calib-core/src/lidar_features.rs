@@ -133,8 +133,14 @@ pub struct PointsSoA {
     pub z: Vec<f32>,
     /// Per-point weight in the score (line points: the strength of their depth jump).
     pub w: Vec<f32>,
+    /// The LiDAR line (cluster) each point belongs to; a line's points are stored together, so the
+    /// ids never decrease. The points of one line move together under a wrong extrinsic, so a
+    /// standard error counts lines, not points ([`crate::score::WindowFrame::paired_gain`]).
+    pub line: Vec<u32>,
     /// Σ w, the score's normaliser.
     pub wsum: f32,
+    /// One past the largest line id stored.
+    pub lines: u32,
 }
 
 impl PointsSoA {
@@ -144,7 +150,9 @@ impl PointsSoA {
             y: Vec::with_capacity(n),
             z: Vec::with_capacity(n),
             w: Vec::with_capacity(n),
+            line: Vec::with_capacity(n),
             wsum: 0.0,
+            lines: 0,
         }
     }
     pub fn len(&self) -> usize {
@@ -158,32 +166,44 @@ impl PointsSoA {
         self.y.clear();
         self.z.clear();
         self.w.clear();
+        self.line.clear();
         self.wsum = 0.0;
+        self.lines = 0;
     }
-    /// Push with weight 1 unless full; returns whether it was stored.
+    /// Push with weight 1 unless full, as a line of its own; returns whether it was stored.
     #[inline]
     pub fn push(&mut self, p: [f32; 3]) -> bool {
         self.push_weighted(p, 1.0)
     }
-    /// Push unless full; returns whether it was stored.
+    /// Push unless full, as a line of its own; returns whether it was stored.
     #[inline]
     pub fn push_weighted(&mut self, p: [f32; 3], w: f32) -> bool {
+        self.push_on_line(p, w, self.lines)
+    }
+    /// Push unless full, on line `line` (not below the last point's); returns whether it was stored.
+    #[inline]
+    pub fn push_on_line(&mut self, p: [f32; 3], w: f32, line: u32) -> bool {
         if self.x.len() == self.x.capacity() {
             return false;
         }
+        debug_assert!(self.line.last().is_none_or(|&l| l <= line));
         self.x.push(p[0]);
         self.y.push(p[1]);
         self.z.push(p[2]);
         self.w.push(w);
+        self.line.push(line);
         self.wsum += w;
+        self.lines = self.lines.max(line + 1);
         true
     }
     pub fn get(&self, i: usize) -> [f32; 3] {
         [self.x[i], self.y[i], self.z[i]]
     }
-    /// Append `other` transformed by `t`, as far as capacity allows.
+    /// Append `other` transformed by `t`, as far as capacity allows; its lines stay apart from
+    /// those already stored.
     pub fn extend_transformed(&mut self, other: &PointsSoA, t: &Pose) {
         let m = t.to_homogeneous().cast::<f32>();
+        let first = self.lines;
         for i in 0..other.len() {
             let (x, y, z) = (other.x[i], other.y[i], other.z[i]);
             let p = [
@@ -191,7 +211,7 @@ impl PointsSoA {
                 m[(1, 0)] * x + m[(1, 1)] * y + m[(1, 2)] * z + m[(1, 3)],
                 m[(2, 0)] * x + m[(2, 1)] * y + m[(2, 2)] * z + m[(2, 3)],
             ];
-            if !self.push_weighted(p, other.w[i]) {
+            if !self.push_on_line(p, other.w[i], first + other.line[i]) {
                 return;
             }
         }
@@ -888,6 +908,7 @@ impl LidarFeatures {
                 } else {
                     &mut out.vertical
                 };
+                let line = dst.lines;
                 for &c in &self.members {
                     let p = pts[self.cell[c as usize] as usize];
                     let bg = self.background[c as usize];
@@ -902,7 +923,7 @@ impl LidarFeatures {
                             jump_weight(jump, self.cfg.full_weight_jump_m),
                         )
                     };
-                    dst.push_weighted(q, w);
+                    dst.push_on_line(q, w, line);
                 }
             }
         }

@@ -105,8 +105,14 @@ impl WindowFrame {
     }
 
     /// Paired comparison of two extrinsics on this frame: the score difference `S_f(new) − S_f(old)`
-    /// and its standard error from the per-point differences (the same α weighting), so a gate can ask
-    /// for an improvement the frame's own noise cannot explain.
+    /// and its standard error (the same α weighting), so a gate can ask for an improvement the
+    /// frame's own noise cannot explain.
+    ///
+    /// The standard error is cluster-robust over the LiDAR lines ([`PointsSoA::line`]): the points
+    /// of one line sit on one image edge and move together under a wrong extrinsic, so their
+    /// differences are one piece of evidence, not one per point. With `d_i` the weighted
+    /// differences, `d̄` their mean and `S_c` a line's sum of `d_i − d̄`, the variance of the sum is
+    /// `Σ_c S_c²` (a line of one point gives the per-point estimate `Σ_i (d_i − d̄)²`).
     pub fn paired_gain(
         &self,
         new: &Projection,
@@ -140,29 +146,27 @@ impl WindowFrame {
             (&self.horizontal, &maps[HORIZONTAL], wh),
             (&self.vertical, &maps[VERTICAL], wv),
         ] {
-            let (mut s, mut s2) = (0.0f64, 0.0f64);
             let n = cloud.len();
+            // Per line: its sum and count; over the lines: Σ S², Σ n·S, Σ n², so that
+            // Σ_c (S_c − n_c·d̄)² comes out of one pass.
+            let mut lines = LineMoments::default();
             // Both projections' lookups a chunk at a time, as `sum_cloud` does (the same values as
             // one point at a time: `sample_n` is `sample`, and a point behind the camera gets 0
             // either way), summed in point order.
-            for (((xs, ys), zs), ws) in chunks(cloud) {
+            for (c, (((xs, ys), zs), ws)) in chunks(cloud).enumerate() {
                 project_chunk(new, xs, ys, zs, &mut un, &mut vn);
                 project_chunk(old, xs, ys, zs, &mut uo, &mut vo);
                 map.sample_n(&un, &vn, &mut at_new);
                 map.sample_n(&uo, &vo, &mut at_old);
-                for ((&a, &b), &w) in at_new.iter().zip(&at_old).zip(ws) {
-                    let d = w as f64 * (a - b) as f64;
-                    s += d;
-                    s2 += d * d;
+                let ids = &cloud.line[c * CHUNK..c * CHUNK + ws.len()];
+                for (((&a, &b), &w), &id) in at_new.iter().zip(&at_old).zip(ws).zip(ids) {
+                    lines.add(id, w as f64 * (a - b) as f64);
                 }
             }
+            gain += w * lines.total;
             if n > 1 {
-                let mean = s / n as f64;
-                let point_var = (s2 / n as f64 - mean * mean).max(0.0);
-                // Weighted sum of n differences: variance n·w²·σ².
-                var += n as f64 * w * w * point_var;
+                var += w * w * lines.variance_of_sum();
             }
-            gain += w * s;
         }
         (gain, var.sqrt())
     }
@@ -228,6 +232,53 @@ pub fn sum_cloud(map: &ScoreMap, cloud: &PointsSoA, proj: &Projection) -> f32 {
         }
     }
     s
+}
+
+/// Running sums of one cloud's differences by line, for [`WindowFrame::paired_gain`].
+#[derive(Default)]
+struct LineMoments {
+    /// Σ d over all points, and their count.
+    total: f64,
+    count: f64,
+    /// The open line: its id, sum and count.
+    line: Option<u32>,
+    sum: f64,
+    n: f64,
+    /// Σ S_c², Σ n_c·S_c, Σ n_c² over the closed lines.
+    s2: f64,
+    ns: f64,
+    n2: f64,
+}
+
+impl LineMoments {
+    #[inline]
+    fn add(&mut self, id: u32, d: f64) {
+        if self.line != Some(id) {
+            self.close();
+            self.line = Some(id);
+        }
+        self.sum += d;
+        self.n += 1.0;
+        self.total += d;
+        self.count += 1.0;
+    }
+
+    fn close(&mut self) {
+        self.s2 += self.sum * self.sum;
+        self.ns += self.n * self.sum;
+        self.n2 += self.n * self.n;
+        (self.sum, self.n) = (0.0, 0.0);
+    }
+
+    /// `Σ_c (S_c − n_c·d̄)²`: the cluster-robust variance of `total`.
+    fn variance_of_sum(mut self) -> f64 {
+        self.close();
+        if self.count == 0.0 {
+            return 0.0;
+        }
+        let mean = self.total / self.count;
+        (self.s2 - 2.0 * mean * self.ns + mean * mean * self.n2).max(0.0)
+    }
 }
 
 /// Points projected and looked up together by [`sum_cloud`] and [`WindowFrame::paired_gain`].
@@ -300,18 +351,61 @@ mod tests {
         (f, k)
     }
 
-    /// [`frame_with_line`] with 37 more horizontal points: past one chunk, with points behind the
-    /// camera, beyond the image and on its border.
+    /// [`frame_with_line`] with 37 more horizontal points on lines of 5 (lines across chunk
+    /// borders): past one chunk, with points behind the camera, beyond the image and on its border.
     fn frame_with_points_past_one_chunk() -> (WindowFrame, Intrinsics) {
         let (mut f, k) = frame_with_line();
         for i in 0..37 {
             let t = i as f32;
-            f.horizontal.push_weighted(
+            f.horizontal.push_on_line(
                 [t * 0.05 - 0.9, t * 0.03 - 0.5, 10.0 - t * 0.4],
                 1.0 + t * 0.1,
+                i / 5,
             );
         }
         (f, k)
+    }
+
+    /// `f` with every point stored `copies` times, on the point's own line (`same_line`) or each copy
+    /// a line of its own.
+    fn repeated(f: &WindowFrame, copies: usize, same_line: bool) -> WindowFrame {
+        let mut rep = WindowFrame::new(100, 100, 64 * copies);
+        rep.maps = f.maps.clone();
+        for (src, dst) in [
+            (&f.horizontal, &mut rep.horizontal),
+            (&f.vertical, &mut rep.vertical),
+        ] {
+            for i in 0..src.len() {
+                for _ in 0..copies {
+                    if same_line {
+                        dst.push_on_line(src.get(i), src.w[i], src.line[i]);
+                    } else {
+                        dst.push_weighted(src.get(i), src.w[i]);
+                    }
+                }
+            }
+        }
+        rep
+    }
+
+    /// Copies of a line's points are no new evidence: counted by line, the standard error stays;
+    /// counted by point (each copy its own line), it would halve with four copies.
+    #[test]
+    fn repeating_a_line_s_points_adds_no_evidence() {
+        let (f, k) = frame_with_points_past_one_chunk();
+        let new = Projection::new(&k, &Pose::translation(0.01, -0.005, 0.0));
+        let old = Projection::new(&k, &Pose::identity());
+        let (g1, se1) = f.paired_gain(&new, &old, Stage::Fine, 0.65);
+        let (g4, se4) = repeated(&f, 4, true).paired_gain(&new, &old, Stage::Fine, 0.65);
+        assert!((g1 - g4).abs() < 1e-5 * g1.abs(), "{g1} vs {g4}");
+        assert!((se1 - se4).abs() < 1e-5 * se1, "{se1} vs {se4}");
+        let single = repeated(&f, 1, false);
+        let (_, se_single) = single.paired_gain(&new, &old, Stage::Fine, 0.65);
+        let (_, se_apart) = repeated(&f, 4, false).paired_gain(&new, &old, Stage::Fine, 0.65);
+        assert!(
+            (se_apart - 0.5 * se_single).abs() < 1e-5 * se_single,
+            "{se_apart} vs {se_single}"
+        );
     }
 
     #[test]
@@ -388,21 +482,29 @@ mod tests {
                 (&f.horizontal, &maps[HORIZONTAL], wh),
                 (&f.vertical, &maps[VERTICAL], wv),
             ] {
-                let (mut s, mut s2) = (0.0f64, 0.0f64);
                 let (a, b) = (at(map, &new, c), at(map, &old, c));
-                for i in 0..c.len() {
-                    let d = c.w[i] as f64 * (a[i] - b[i]) as f64;
-                    s += d;
-                    s2 += d * d;
+                let d: Vec<f64> = (0..c.len())
+                    .map(|i| c.w[i] as f64 * (a[i] - b[i]) as f64)
+                    .collect();
+                let mean = d.iter().sum::<f64>() / d.len() as f64;
+                // Σ over lines of (Σ over the line's points of d − d̄)².
+                let mut by_line = std::collections::BTreeMap::<u32, f64>::new();
+                for (i, &di) in d.iter().enumerate() {
+                    *by_line.entry(c.line[i]).or_default() += di - mean;
                 }
-                let n = c.len() as f64;
-                let mean = s / n;
-                var += n * w * w * (s2 / n - mean * mean).max(0.0);
-                gain += w * s;
+                var += w * w * by_line.values().map(|s| s * s).sum::<f64>();
+                gain += w * d.iter().sum::<f64>();
             }
             let (g, se) = f.paired_gain(&new, &old, stage, 0.65);
-            assert_eq!(g.to_bits(), gain.to_bits(), "{stage:?}");
-            assert_eq!(se.to_bits(), var.sqrt().to_bits(), "{stage:?}");
+            assert!(
+                (g - gain).abs() <= 1e-12 * gain.abs(),
+                "{stage:?}: {g} vs {gain}"
+            );
+            assert!(
+                (se - var.sqrt()).abs() <= 1e-9 * var.sqrt(),
+                "{stage:?}: {se} vs {}",
+                var.sqrt()
+            );
             assert!(g != 0.0, "the shift changes the score");
         }
     }
