@@ -12,6 +12,7 @@ use crate::lidar_features::{
 use crate::local_map::LocalMap;
 pub use crate::local_map::{LocalMapStatus, MountJump, ResetReason};
 use crate::ndt::NdtConfig;
+use crate::persistence::Persistence;
 use crate::score::{ClassWeighting, Stage, WindowFrame};
 use crate::search::{Bounds, Neighbourhood, SearchOutcome, Searcher, Steps};
 use crate::translation::TranslationProfile;
@@ -50,11 +51,14 @@ pub struct EstimatorConfig {
     pub grey_stay_fine: f32,
     /// Step of the F_c neighbourhood (detection and confidence).
     pub detection_steps: Steps,
-    /// F_c at or above this: calibrated.
-    pub calibrated_fc: f64,
     /// A new extrinsic needs at least this F_c to be accepted.
     pub accept_fc: f64,
-    /// …and a score gain of at least this many standard errors over the window's frames together…
+    /// …and a score gain of at least this many standard errors over the frames of the persisting
+    /// windows together (see `persist_windows`; the standard errors count LiDAR lines, see
+    /// [`WindowFrame::paired_gain`])… Set from the false moves of no-drift runs on both stretches
+    /// of drive 0013 at 64, 32 and 16 rings (`bench/generalisation.py`, `docs/experiments.md`): 6
+    /// and 5 moved a calibrated rig by at most 0.80° (with `refine_z` 3), 7 by 1.38°, 8 not at all
+    /// but left the protocol's initial 1° offset uncorrected for 20 frames.
     pub gate_z: f64,
     /// …and of at least this many in every frame of the window on its own.
     pub gate_z_frame: f64,
@@ -62,20 +66,6 @@ pub struct EstimatorConfig {
     /// standard errors in every frame (besides `gate_z` pooled): image lines barely see translation,
     /// and with the rotation's per-frame margin it walks centimetres when nothing moved.
     pub gate_z_translation: f64,
-    /// A correction that every window frame supports and that beats the old extrinsic by
-    /// `gate_z_repeat` standard errors pooled, found by the searches of `repeat_frames` consecutive
-    /// frames within `repeat_tol_deg` per rotation axis, passes the gate too. 0 frames: off.
-    /// Only corrections of at least `repeat_min_deg` on some axis: the noise of a still mount moves
-    /// the window's optimum by about 0.1–0.2°, and would pass too. Off by default since the
-    /// translation is estimated: on KITTI its changes were worse than what they replaced on average
-    /// (20 changes over 72 protocol seeds, 0.198° → 0.277°), and with the translation estimate it
-    /// took the extrinsic into the scene's second mode (0.5° in pitch and 0.75° in roll off) on
-    /// seeds 56 and 45; seeds 1–72 0.112° without it against 0.117° with it and
-    /// `odometry_escape_z` 2 (README).
-    pub gate_z_repeat: f64,
-    pub repeat_frames: usize,
-    pub repeat_tol_deg: f64,
-    pub repeat_min_deg: f64,
     /// Points kept per window frame (evenly thinned beyond).
     pub max_points_per_frame: usize,
     /// Fewer line points than this in view, or fewer image segments: the frame is featureless.
@@ -107,7 +97,8 @@ pub struct EstimatorConfig {
     pub refine_frames: usize,
     pub refine_min_frames: usize,
     /// A refinement must beat the published extrinsic by this many standard errors over those frames
-    /// together, and in every frame of the window.
+    /// together, and in every frame of the window. 5 rather than 3: the refinements of no-drift
+    /// runs walked a calibrated rig to 0.80° (16 rings, validation stretch) at 3, to 0.55° at 5.
     pub refine_z: f64,
     /// A refinement moves each rotation axis by at most this much (degrees).
     pub refine_max_deg: f64,
@@ -129,14 +120,8 @@ pub struct EstimatorConfig {
     pub step_evaluations: usize,
     /// The newest-frame search moves each rotation axis by at most this much (degrees): one frame's
     /// optimum a degree away is as often an aliased line pattern as a shift; those wait for the
-    /// newest-pair test or the window gate.
+    /// window gate.
     pub step_max_deg: f64,
-    /// On the frame after one whose own shift fell short of the newest-frame tests (or wanted more
-    /// than `step_max_deg`), the two newest frames are searched and tested together against the
-    /// older ones, up to `step_pair_max_deg` per axis: the step's frame and its successor share the
-    /// evidence one frame alone did not have. 0: off, the default: on KITTI it gained 0.007° ± 0.004°
-    /// over 48 protocol seeds for a quarter more search time at p99 (1.25° measured, see README).
-    pub step_pair_max_deg: f64,
     /// A LiDAR mount shift seen by the odometry: NDT's rotation between two scans departs from the
     /// previous scan's motion (at the same velocity) by at least this much (degrees), where a
     /// vehicle's motion changes smoothly (0.01–0.25° on KITTI 0013; the protocol's 0.87° steps give
@@ -195,6 +180,13 @@ pub struct EstimatorConfig {
     /// have seen a camera-side shift the odometry cannot see (counting them, the odometry-off runs
     /// of seeds 1–12 went 0.216° → 0.267°).
     pub window_z_older: f64,
+    /// A window correction the odometry did not propose is published only when the optima of the
+    /// `persist_windows − 1` windows before it that share no frame with it (3 and 6 frames back)
+    /// lie within `persist_tol_deg` of it on every rotation axis (on the wide map, within
+    /// `coarse_grid_step_deg`; see [`crate::persistence`]).
+    /// 1: off.
+    pub persist_windows: usize,
+    pub persist_tol_deg: f64,
     /// The translation's long-horizon estimate (see [`crate::translation`]): the cells of a
     /// `translation_step_m` lattice within `translation_radius_m` of the initial translation (257
     /// cells at 2 cm and 8 cm), each frame scored at every cell; the best cell over the last `translation_frames` frames
@@ -231,15 +223,10 @@ impl Default for EstimatorConfig {
             grey_enter_fine: 0.4,
             grey_stay_fine: 0.3,
             detection_steps: Steps::deg_m(0.2, 0.0),
-            calibrated_fc: 0.9,
             accept_fc: 0.8,
-            gate_z: 8.0,
+            gate_z: 6.0,
             gate_z_frame: 1.0,
             gate_z_translation: 10.0,
-            gate_z_repeat: 5.0,
-            repeat_frames: 0,
-            repeat_tol_deg: 0.3,
-            repeat_min_deg: 0.3,
             max_points_per_frame: 2000,
             min_points: 40,
             min_segments: 10,
@@ -250,7 +237,7 @@ impl Default for EstimatorConfig {
             max_update_deg: 1.25,
             refine_frames: 18,
             refine_min_frames: 2,
-            refine_z: 3.0,
+            refine_z: 5.0,
             refine_max_deg: 0.5,
             refine_evaluations: 300,
             refine_frame_evaluations: 2400,
@@ -259,7 +246,6 @@ impl Default for EstimatorConfig {
             step_z_older: 5.0,
             step_evaluations: 500,
             step_max_deg: 0.75,
-            step_pair_max_deg: 0.0,
             odometry_jump_deg: 0.4,
             odometry_z: 2.0,
             odometry_climb_deg: 0.2,
@@ -270,6 +256,8 @@ impl Default for EstimatorConfig {
             odometry_escape_deg: 0.75,
             odometry_escape_z: 5.0,
             window_z_older: 2.0,
+            persist_windows: 3,
+            persist_tol_deg: 0.3,
             translation_frames: 100,
             translation_min_frames: 30,
             translation_radius_m: 0.08,
@@ -343,12 +331,7 @@ impl EstimatorConfig {
             "gate_z" => self.gate_z = v,
             "gate_z_frame" => self.gate_z_frame = v,
             "gate_z_translation" => self.gate_z_translation = v,
-            "gate_z_repeat" => self.gate_z_repeat = v,
-            "repeat_frames" => self.repeat_frames = v as usize,
-            "repeat_tol_deg" => self.repeat_tol_deg = v,
-            "repeat_min_deg" => self.repeat_min_deg = v,
             "accept_fc" => self.accept_fc = v,
-            "calibrated_fc" => self.calibrated_fc = v,
             "coarse_tau_px" => self.image.coarse_tau_px = v as f32,
             "fine_sigma_px" => self.image.fine_sigma_px = v as f32,
             "fine_contrast_radius_px" => self.image.fine_contrast_radius_px = v as usize,
@@ -377,7 +360,6 @@ impl EstimatorConfig {
             "step_evaluations" => self.step_evaluations = v as usize,
             "step_z_older" => self.step_z_older = v,
             "step_max_deg" => self.step_max_deg = v,
-            "step_pair_max_deg" => self.step_pair_max_deg = v,
             "odometry_jump_deg" => self.odometry_jump_deg = v,
             "odometry_z" => self.odometry_z = v,
             "odometry_climb_deg" => self.odometry_climb_deg = v,
@@ -388,6 +370,8 @@ impl EstimatorConfig {
             "odometry_escape_deg" => self.odometry_escape_deg = v,
             "odometry_escape_z" => self.odometry_escape_z = v,
             "window_z_older" => self.window_z_older = v,
+            "persist_windows" => self.persist_windows = v as usize,
+            "persist_tol_deg" => self.persist_tol_deg = v,
             "translation_frames" => self.translation_frames = v as usize,
             "translation_min_frames" => self.translation_min_frames = v as usize,
             "translation_radius_m" => self.translation_radius_m = v,
@@ -441,12 +425,12 @@ impl EstimatorConfig {
 /// What the estimator says about the calibration after a frame.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum CalibrationState {
-    /// The published extrinsic fits the scene (F_c high); nothing to correct.
+    /// The verdict is calibrated, as on the frame before: nothing to correct.
     Monitoring,
-    /// A miscalibration is detected and the search has not yet produced an extrinsic that passes the
-    /// gate.
+    /// The verdict is miscalibrated ([`FrameReport::miscalibrated`]): this frame published a
+    /// correction, or holds an odometry jump the image has yet to confirm.
     Correcting,
-    /// A miscalibration was corrected: a new extrinsic passed the gate with a calibrated F_c.
+    /// The first calibrated verdict after `correcting` frames: the corrections have ended.
     Converged,
     /// The frame had too few line features (sky, fog, blank image, no discontinuities): no update.
     Featureless,
@@ -467,16 +451,13 @@ impl CalibrationState {
 /// path moves the calibration, and how far each one's changes can be trusted.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum UpdateSource {
-    /// The window search's result beat the published extrinsic in every frame of the window and by
-    /// `gate_z` standard errors pooled.
+    /// The window search's result beat the published extrinsic in every frame of the window, the
+    /// windows before it found the same, and their frames together prefer it by `gate_z` standard
+    /// errors (see `persist_windows`).
     Window,
-    /// The same correction, short of `gate_z` pooled, found by `repeat_frames` consecutive windows.
-    Repeated,
     /// The newest frame alone preferred a shifted extrinsic that the window's older frames object
     /// to: a mount shift caught on the frame it happened.
     NewestFrame,
-    /// The same test on the two newest frames together, the frame after the newest alone fell short.
-    NewestPair,
     /// A mount shift the LiDAR odometry saw (NDT's rotation departing from the vehicle's motion),
     /// carried into the extrinsic and confirmed by the newest frame against the older ones.
     OdometryJump,
@@ -487,11 +468,9 @@ pub enum UpdateSource {
 }
 
 impl UpdateSource {
-    pub const ALL: [UpdateSource; 7] = [
+    pub const ALL: [UpdateSource; 5] = [
         UpdateSource::Window,
-        UpdateSource::Repeated,
         UpdateSource::NewestFrame,
-        UpdateSource::NewestPair,
         UpdateSource::OdometryJump,
         UpdateSource::Refinement,
         UpdateSource::Translation,
@@ -500,9 +479,7 @@ impl UpdateSource {
     pub fn name(self) -> &'static str {
         match self {
             UpdateSource::Window => "window",
-            UpdateSource::Repeated => "repeated",
             UpdateSource::NewestFrame => "newest-frame",
-            UpdateSource::NewestPair => "newest-pair",
             UpdateSource::OdometryJump => "odometry-jump",
             UpdateSource::Refinement => "refinement",
             UpdateSource::Translation => "translation",
@@ -519,6 +496,11 @@ pub struct FrameReport {
     pub extrinsic: Pose,
     /// The test that published a new extrinsic on this frame; `None` when the extrinsic was held.
     pub update: Option<UpdateSource>,
+    /// The verdict on the extrinsic in effect when the frame arrived: this frame's evidence says it
+    /// is wrong. That is, a test published a correction of it ([`Self::update`]), or the LiDAR
+    /// odometry saw the mount move and the image has not confirmed the move yet (it is retried on
+    /// the next frames). F_c alone is no verdict: at the KITTI calibration it spans 0.5–1.0.
+    pub miscalibrated: bool,
     /// F_c of the published extrinsic over the window.
     pub confidence: f64,
     /// F_c of the previously published extrinsic, before this frame's search.
@@ -627,11 +609,11 @@ pub struct Estimator {
     confidence: f64,
     stage: Stage,
     correcting: bool,
-    /// The last correction short of the pooled gate, and for how many consecutive frames the search
-    /// has found it.
-    pending: Option<(Pose, usize)>,
-    /// The newest frame alone found a shift last frame that its tests did not publish.
-    shift_unconfirmed: bool,
+    /// The image has corrected the extrinsic itself (window or newest-frame path) since the start:
+    /// until then an odometry jump carries the initial extrinsic's error along, and a refinement
+    /// from there climbs within its bound into whatever the scene prefers (protocol seed 2: 1.05°
+    /// to 1.43° at frame 14, before the window's correction at 27).
+    image_corrected: bool,
     /// A jump the odometry saw that no frame confirmed yet, and the kept frames since it (its own
     /// included): tested again with the next frame (see `odometry_defer_frames`).
     pending_jump: Option<(Pose, usize)>,
@@ -658,6 +640,8 @@ pub struct Estimator {
     spare: usize,
     searcher: Searcher,
     translation: TranslationProfile,
+    /// The window optima of the last frames, for the window gate's persistence test.
+    persistence: Persistence,
     /// The last [`WindowFrame::id`] given.
     next_frame_id: u64,
     /// First image row the next image is processed from: the highest projected line point of the
@@ -723,6 +707,7 @@ impl Estimator {
                 cfg.translation_step_m,
                 cfg.translation_frames,
             ),
+            persistence: Persistence::default(),
             next_frame_id: 0,
             row_start: 0,
             ahead: None,
@@ -733,8 +718,7 @@ impl Estimator {
             confidence: 0.0,
             stage: Stage::Coarse,
             correcting: false,
-            pending: None,
-            shift_unconfirmed: false,
+            image_corrected: false,
             pending_jump: None,
             kept_recent: 0,
             shifted_recent: 0,
@@ -766,8 +750,8 @@ impl Estimator {
         self.order.clear();
         self.epoch = 0;
         self.mount_frames = 0;
-        self.shift_unconfirmed = false;
         self.pending_jump = None;
+        self.persistence.clear();
         self.local.reset();
     }
 
@@ -949,6 +933,7 @@ impl Estimator {
             state: CalibrationState::Featureless,
             extrinsic: self.accepted,
             update: None,
+            miscalibrated: false,
             confidence: self.confidence,
             confidence_before: self.confidence,
             covariance: self.covariance,
@@ -1023,10 +1008,6 @@ impl Estimator {
             self.cfg.detection_steps,
         );
         report.confidence_before = before.fraction_lower;
-        let miscalibrated = before.fraction_lower < self.cfg.calibrated_fc;
-        if miscalibrated {
-            self.correcting = true;
-        }
 
         let bounds = self.bounds();
         // Coarse climb on the wide map (its steps' translation part is zero: rotation only, where the
@@ -1060,6 +1041,7 @@ impl Estimator {
         report.evaluations = outcome.evaluations + 2 * crate::search::NEIGHBOURS;
 
         let mut published: Neighbourhood = before;
+        let mut window_optimum = None;
         if outcome.moves > 0 {
             // Better in every frame of the window, each by more than `gate_z_frame` standard errors of
             // its own per-point differences (clutter that one frame happens to prefer does not pass),
@@ -1095,10 +1077,7 @@ impl Estimator {
             } else {
                 outcome.pose
             };
-            // A correction the window supports in every frame but short of `gate_z` pooled still
-            // passes when the previous frames' searches found the same one: consecutive windows
-            // agreeing on it is evidence the single window's margin does not show.
-            let (each, total, se) = window_gain(
+            let (each, _, _) = window_gain(
                 window,
                 &k,
                 &candidate,
@@ -1107,26 +1086,45 @@ impl Estimator {
                 alpha,
                 z_frame,
             );
-            let step = pose_delta(&(candidate * self.accepted.inverse()));
-            let qualifies = full
-                && each
-                && total > self.cfg.gate_z_repeat * se
-                && step.fixed_rows::<3>(0).amax() >= self.cfg.repeat_min_deg.to_radians();
-            let seen = match self.pending {
-                Some((p, count))
-                    if pose_delta(&(candidate * p.inverse()))
-                        .fixed_rows::<3>(0)
-                        .amax()
-                        <= self.cfg.repeat_tol_deg.to_radians() =>
-                {
-                    count + 1
-                }
-                _ => 1,
+            window_optimum = Some(candidate);
+            // On the wide map the climb starts from a grid of `coarse_grid_step_deg`: optima closer
+            // than one grid step are one basin (a correction found 0.4° apart on consecutive
+            // windows, one coarse step, on the development drive's first frames).
+            let tol_deg = match stage {
+                Stage::Coarse => self.cfg.persist_tol_deg.max(self.cfg.coarse_grid_step_deg),
+                Stage::Fine => self.cfg.persist_tol_deg,
             };
-            self.pending = qualifies.then_some((candidate, seen));
-            let repeated =
-                self.cfg.repeat_frames > 0 && qualifies && seen >= self.cfg.repeat_frames;
-            let pooled = full && each && total > z * se;
+            let persists = || {
+                self.persistence.agrees(
+                    &candidate,
+                    self.cfg.window,
+                    self.cfg.persist_windows,
+                    tol_deg.to_radians(),
+                )
+            };
+            // The disjoint windows that found it are its evidence together: the candidate against
+            // the published extrinsic over all their frames, each frame counted once.
+            // Only the window's frames hold wide maps: on the coarse stage the window is all there is.
+            let span = match stage {
+                Stage::Coarse => n,
+                Stage::Fine => (self.cfg.window * self.cfg.persist_windows.max(1)).min(m),
+            };
+            let persisted = || {
+                if !persists() {
+                    return false;
+                }
+                let (_, total, se) = window_gain(
+                    &kept[m - span..],
+                    &k,
+                    &candidate,
+                    &self.accepted,
+                    stage,
+                    alpha,
+                    0.0,
+                );
+                total > z * se
+            };
+            let pooled = full && each && persisted();
             // The kept frames the odometry carried across its last jump saw the same mount (turned
             // by the jump): a correction of what was wrong all along is not one they object to.
             // Only those: frames from before the last change that were not carried may have seen
@@ -1151,7 +1149,7 @@ impl Estimator {
                     self.cfg.window_z_older,
                 )
             };
-            if (pooled || repeated) && !objected() {
+            if pooled && !objected() {
                 let after = self.searcher.neighbourhood(
                     window,
                     &k,
@@ -1162,21 +1160,14 @@ impl Estimator {
                 );
                 if after.fraction_lower >= self.cfg.accept_fc {
                     self.accepted = candidate;
-                    report.update = Some(if pooled {
-                        UpdateSource::Window
-                    } else {
-                        UpdateSource::Repeated
-                    });
+                    report.update = Some(UpdateSource::Window);
+                    self.image_corrected = true;
                     published = after;
-                    self.pending = None;
                     self.epoch = window.len();
                     self.mount_frames = window.len();
                 }
             }
-        } else {
-            self.pending = None;
         }
-        let unconfirmed_before = std::mem::take(&mut self.shift_unconfirmed);
         // An unconfirmed jump is retried only while nothing else changed the extrinsic.
         let pending_jump = self.pending_jump.take().filter(|_| report.update.is_none());
         // The mount's move the odometry saw, in the camera frame, when the image confirms it, and
@@ -1213,46 +1204,26 @@ impl Estimator {
             {
                 self.pending_jump = Some((j, since));
             }
-            // The newest `frames` frames against the window's older ones, within `max_deg` per axis.
-            let mut shift_in = |frames: usize, max_deg: f64| {
-                step_search(
-                    &mut self.searcher,
-                    &self.cfg,
-                    &kept[m - frames..],
-                    &window[..n - frames],
-                    &k,
-                    &Bounds {
-                        max_update_rot: max_deg.to_radians(),
-                        ..bounds
-                    },
-                )
-            };
-            let mut frames = 1;
-            let (single, source) = match hinted {
-                Some(p) => {
-                    frames = since;
-                    (
-                        StepOutcome {
-                            proposed: true,
-                            shift: Some(p),
-                        },
-                        UpdateSource::OdometryJump,
-                    )
-                }
+            // The odometry's proposal on the frames since the jump, else the newest frame alone
+            // against the window's older ones.
+            let (frames, found) = match hinted {
+                Some(p) => (since, Some((p, UpdateSource::OdometryJump))),
                 None => (
-                    shift_in(frames, self.cfg.step_max_deg),
-                    UpdateSource::NewestFrame,
+                    1,
+                    step_search(
+                        &mut self.searcher,
+                        &self.cfg,
+                        &kept[m - 1..],
+                        &window[..n - 1],
+                        &k,
+                        &Bounds {
+                            max_update_rot: self.cfg.step_max_deg.to_radians(),
+                            ..bounds
+                        },
+                    )
+                    .map(|p| (p, UpdateSource::NewestFrame)),
                 ),
             };
-            let mut found = single.shift.map(|p| (p, source));
-            // Only after a shift the newest frame alone found but could not confirm: there the pair
-            // has something to confirm, and it costs a second search.
-            if found.is_none() && self.cfg.step_pair_max_deg > 0.0 && unconfirmed_before && n >= 3 {
-                frames = 2;
-                let pair = shift_in(frames, self.cfg.step_pair_max_deg);
-                found = pair.shift.map(|p| (p, UpdateSource::NewestPair));
-            }
-            self.shift_unconfirmed = single.proposed && single.shift.is_none() && found.is_none();
             let newest = &kept[m - frames..];
             if let Some((shifted, source)) = found {
                 let after = self.searcher.neighbourhood(
@@ -1271,12 +1242,10 @@ impl Estimator {
                 }
                 self.accepted = shifted;
                 report.update = Some(source);
+                self.image_corrected |= source != UpdateSource::OdometryJump;
                 published = after;
-                self.pending = None;
                 self.pending_jump = None;
                 self.epoch = newest.len();
-                // The shift is a detected miscalibration, whatever the window's F_c said before.
-                self.correcting = true;
             }
         }
         if report.update.is_none()
@@ -1342,20 +1311,26 @@ impl Estimator {
         }
         self.confidence = published.fraction_lower;
         self.covariance = published.covariance;
-        let calibrated_now = self.confidence >= self.cfg.calibrated_fc;
-        report.state = if self.correcting && report.update.is_some() && calibrated_now {
-            self.correcting = false;
-            CalibrationState::Converged
-        } else if self.correcting && calibrated_now {
-            // The held extrinsic scores as calibrated again without a change (a detection on a
-            // cluttered window that the next frames do not confirm): back to monitoring.
-            self.correcting = false;
-            CalibrationState::Monitoring
-        } else if self.correcting {
+        report.miscalibrated = report.update.is_some() || self.pending_jump.is_some();
+        // The state follows the verdict alone; F_c does not enter it (at the KITTI calibration it
+        // spans 0.5–1.0, and a state taken from it said `correcting` on 44 % of a calibrated drive).
+        report.state = if report.miscalibrated {
+            self.correcting = true;
             CalibrationState::Correcting
+        } else if std::mem::take(&mut self.correcting) {
+            CalibrationState::Converged
         } else {
             CalibrationState::Monitoring
         };
+        // The optima are of the mount: a change the image made leaves them as they are; a jump
+        // the odometry saw moves them with the mount. This frame's window straddles the jump.
+        match carry {
+            Some((l, _)) => {
+                self.persistence.carry(&l);
+                self.persistence.record(None);
+            }
+            None => self.persistence.record(window_optimum),
+        }
         report.extrinsic = self.accepted;
         report.confidence = self.confidence;
         report.covariance = self.covariance;
@@ -1378,8 +1353,11 @@ impl Estimator {
         let epoch = epoch.min(m);
         // Without `refine_across_jumps`, every correction resets `mount_frames` with `epoch`.
         let span = mount_frames.clamp(epoch, m);
-        (self.cfg.refine_frames > 0 && epoch > 0 && span >= self.cfg.refine_min_frames.max(2))
-            .then_some(span)
+        (self.cfg.refine_frames > 0
+            && self.image_corrected
+            && epoch > 0
+            && span >= self.cfg.refine_min_frames.max(2))
+        .then_some(span)
     }
 
     /// Where a search starts and what it may not leave.
@@ -1533,7 +1511,7 @@ impl Estimator {
                 let u = (m[0] * x + m[1] * y + m[2] * z + m[3]) / wz;
                 let v = (m[4] * x + m[5] * y + m[6] * z + m[7]) / wz;
                 if u >= 0.0 && v >= 0.0 && u <= w - 1.0 && v <= h - 1.0 {
-                    dst.push_weighted([x, y, z], src.w[i]);
+                    dst.push_on_line([x, y, z], src.w[i], src.line[i]);
                 }
             }
         }
@@ -1665,14 +1643,6 @@ fn refine_climb(
     thin_rotation_climb(searcher, cfg, frames, k, from, steps, budget, &bounds)
 }
 
-/// What the newest-frame search found.
-struct StepOutcome {
-    /// A shift of at least `step_min_deg` on some axis, published or not.
-    proposed: bool,
-    /// The shift, when it passed the tests.
-    shift: Option<Pose>,
-}
-
 /// The newest frame(s) alone, within `bounds.max_update_rot` per axis: the coarse stage, then a
 /// rotation-only climb on the thin map; the result if those frames prefer it to the published
 /// extrinsic by `step_z` of their standard errors on both maps, the older frames object by
@@ -1684,7 +1654,7 @@ fn step_search(
     older: &[&WindowFrame],
     k: &Intrinsics,
     bounds: &Bounds,
-) -> StepOutcome {
+) -> Option<Pose> {
     let coarse = coarse_search(searcher, cfg, newest, k, bounds);
     let budget = cfg.step_evaluations.saturating_sub(coarse.evaluations);
     let fine = thin_rotation_climb(
@@ -1700,34 +1670,25 @@ fn step_search(
     let step = pose_delta(&(fine.pose * bounds.start.inverse()));
     let largest = step.fixed_rows::<3>(0).amax();
     if largest < cfg.step_min_deg.to_radians() {
-        return StepOutcome {
-            proposed: false,
-            shift: None,
-        };
+        return None;
     }
     // At the bound the frame wants more than this path may give: a larger shift, or an alias (a
     // bounded climb trades one axis for another: on the synthetic street a 1° step came out 0.76°
-    // the wrong way in roll). The next frame's pair test or the window gate decides those.
+    // the wrong way in roll). The window gate decides those.
     let at_bound = largest > (bounds.max_update_rot - cfg.fine_min_steps.rot).max(0.0);
     if at_bound {
-        return StepOutcome {
-            proposed: true,
-            shift: None,
-        };
+        return None;
     }
-    StepOutcome {
-        proposed: true,
-        shift: shift_confirmed(
-            cfg,
-            newest,
-            older,
-            k,
-            &fine.pose,
-            &bounds.start,
-            (cfg.step_z, cfg.step_z_older),
-        )
-        .then_some(fine.pose),
-    }
+    shift_confirmed(
+        cfg,
+        newest,
+        older,
+        k,
+        &fine.pose,
+        &bounds.start,
+        (cfg.step_z, cfg.step_z_older),
+    )
+    .then_some(fine.pose)
 }
 
 /// The newest-frame tests of a shifted extrinsic against the published one: the newest frame(s)

@@ -13,6 +13,7 @@ pub mod lidar_features;
 pub mod local_map;
 pub mod lsd;
 pub mod ndt;
+pub mod persistence;
 pub mod score;
 pub mod search;
 pub mod translation;

@@ -17,6 +17,9 @@ use crate::score::{Stage, WindowFrame};
 pub struct TranslationProfile {
     /// Offsets of the cells from the initial translation (metres, camera frame).
     offsets: Vec<[f64; 3]>,
+    /// Each cell's six lattice neighbours are cells too: a best cell that is not interior has not
+    /// been bracketed.
+    interior: Vec<bool>,
     /// `rows × offsets.len()` scores, a ring of the last `rows` frames.
     history: Vec<f32>,
     /// Sum of the kept rows per cell.
@@ -59,7 +62,20 @@ impl TranslationProfile {
         }
         // The lattice is symmetric about its origin, which sits in the middle.
         let centre = offsets.len() / 2;
+        let inside = |o: Vector3<f64>| o.norm() <= radius_m + 1e-9;
+        let interior = offsets
+            .iter()
+            .map(|&o| {
+                let o = vec3(o);
+                (0..3).all(|axis| {
+                    let mut e = Vector3::zeros();
+                    e[axis] = step_m;
+                    inside(o + e) && inside(o - e)
+                })
+            })
+            .collect();
         TranslationProfile {
+            interior,
             history: vec![0.0; rows * offsets.len()],
             sum: vec![0.0; offsets.len()],
             offsets,
@@ -129,6 +145,12 @@ impl TranslationProfile {
             if s > self.sum[best] {
                 best = i;
             }
+        }
+        // A best cell on the rim is not a located optimum: the frames prefer a translation further
+        // out, along a direction the lines barely see (on KITTI's validation stretch, with nothing
+        // drifting, 6–8 cm of vertical translation against pitch) or past the radius. Hold.
+        if !self.interior[best] {
+            return None;
         }
         let (a, c) = (self.offsets[best], self.offsets[self.current]);
         let shift = [a[0] - c[0], a[1] - c[1], a[2] - c[2]];
@@ -322,18 +344,24 @@ mod tests {
         assert!(worst < 0.05, "compensated lines moved by {worst} px");
     }
 
-    #[test]
-    fn the_profile_finds_a_lateral_offset_from_parallax() {
-        // Published: 4 cm off sideways and 2 cm up, with the rotation a window search would have
-        // found there (the far lines in place), so only the near lines are off.
+    /// Published 4 cm off sideways and 2 cm up, with the rotation a window search would have found
+    /// there (the far lines in place), so only the near lines are off; 12 frames observed by cells
+    /// within `radius_m`.
+    fn observed_off_the_truth(radius_m: f64) -> (TranslationProfile, Vector3<f64>) {
         let truth = Pose::identity();
-        let first = frame(0);
         let off = Vector3::new(0.04, -0.02, 0.0);
-        let published = at_cell(&truth, &compensation(&first, &truth), off);
-        let mut profile = TranslationProfile::new(0.06, 0.02, 40);
+        let published = at_cell(&truth, &compensation(&frame(0), &truth), off);
+        let mut profile = TranslationProfile::new(radius_m, 0.02, 40);
         for j in 0..12 {
             profile.observe(&frame(j), &K, &published, 0.65);
         }
+        (profile, off)
+    }
+
+    #[test]
+    fn the_profile_finds_a_lateral_offset_from_parallax() {
+        let truth = Pose::identity();
+        let (profile, off) = observed_off_the_truth(0.08);
         let p = profile
             .proposal(10, 0.03, 3.0)
             .expect("the near lines' offset is found");
@@ -353,5 +381,13 @@ mod tests {
             still.observe(&frame(j), &K, &truth, 0.65);
         }
         assert!(still.proposal(10, 0.01, 3.0).is_none());
+    }
+
+    #[test]
+    fn an_optimum_past_the_rim_is_held() {
+        // The same 4.5 cm offset with cells only 4 cm out: the best cell is on the rim, where the
+        // frames would go further if they could; it is not proposed.
+        let (profile, _) = observed_off_the_truth(0.04);
+        assert!(profile.proposal(10, 0.01, 3.0).is_none());
     }
 }

@@ -144,7 +144,8 @@ fn confidence_separates_calibrated_from_miscalibrated() {
     );
     let mut states = Vec::new();
     let mut fcs = Vec::new();
-    for i in 0..3 {
+    // The verdict needs the windows before the correction to agree with it (persistence): 12 frames.
+    for i in 0..12 {
         let f = world.frame(i);
         let r = est2
             .update(

@@ -1,0 +1,119 @@
+//! Persistence of a window's correction: a mount that moved stays moved, while the optimum of a
+//! few frames wanders with the scene as the car drives (on the validation stretch's 16-ring
+//! variant, with nothing drifting, the 3-frame optimum's roll went +0.2°, −0.7°, −1.25° on three
+//! consecutive frames). A correction the odometry did not see is taken only when the windows before
+//! it, which share no frame with it, found the same one.
+
+use crate::geometry::{Pose, pose_delta};
+
+/// Frames of history: enough for 4 disjoint windows of 3 frames.
+const LEN: usize = 16;
+
+/// The window search's optimum of the last frames, newest last, as absolute extrinsics (`None`: the
+/// search found nothing better than the published one, or the window straddled a mount jump).
+pub struct Persistence {
+    ring: [Option<Pose>; LEN],
+    len: usize,
+    head: usize,
+}
+
+impl Default for Persistence {
+    fn default() -> Self {
+        Persistence {
+            ring: [None; LEN],
+            len: 0,
+            head: 0,
+        }
+    }
+}
+
+impl Persistence {
+    /// Forget every optimum (the estimator was reset).
+    pub fn clear(&mut self) {
+        self.len = 0;
+        self.head = 0;
+    }
+
+    /// This frame's window optimum.
+    pub fn record(&mut self, optimum: Option<Pose>) {
+        self.ring[self.head] = optimum;
+        self.head = (self.head + 1) % LEN;
+        self.len = (self.len + 1).min(LEN);
+    }
+
+    /// The mount moved by `l` (left, camera frame), as the odometry saw it: so did its optima.
+    pub fn carry(&mut self, l: &Pose) {
+        for p in self.ring.iter_mut().flatten() {
+            *p = l * *p;
+        }
+    }
+
+    /// The optima `lag`, `2·lag`, …, `(windows − 1)·lag` frames before this one exist and are within
+    /// `tol_rad` of `candidate` in every rotation axis. `windows` ≤ 1: always.
+    pub fn agrees(&self, candidate: &Pose, lag: usize, windows: usize, tol_rad: f64) -> bool {
+        (1..windows).all(|w| {
+            let back = w * lag.max(1);
+            if back > self.len {
+                return false;
+            }
+            let slot = (self.head + LEN - back) % LEN;
+            self.ring[slot].is_some_and(|p| {
+                let d = pose_delta(&(candidate * p.inverse()));
+                d.fixed_rows::<3>(0).amax() <= tol_rad
+            })
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::{Delta, perturb};
+
+    fn rot(deg: [f64; 3]) -> Pose {
+        let r = deg.map(f64::to_radians);
+        perturb(
+            &Pose::identity(),
+            &Delta::new(r[0], r[1], r[2], 0.0, 0.0, 0.0),
+        )
+    }
+
+    #[test]
+    fn the_same_correction_in_disjoint_windows_agrees_and_a_wandering_one_does_not() {
+        let tol = 0.3f64.to_radians();
+        let mut steady = Persistence::default();
+        for f in 0..7 {
+            steady.record(Some(rot([-1.0 + 0.02 * f as f64, -1.1, 1.1])));
+        }
+        let now = rot([-0.9, -1.0, 1.2]);
+        assert!(steady.agrees(&now, 3, 3, tol));
+        assert!(steady.agrees(&now, 3, 1, tol));
+        // Not enough history for a fourth window.
+        assert!(!steady.agrees(&now, 3, 4, tol));
+
+        let mut wander = Persistence::default();
+        for roll in [0.2, -0.1, 0.0, -0.7, -0.6, -0.9, 0.1] {
+            wander.record(Some(rot([0.3, 0.0, roll])));
+        }
+        assert!(!wander.agrees(&rot([0.3, 0.0, -1.25]), 3, 3, tol));
+
+        // A window that found nothing breaks the agreement; a change clears the history.
+        let mut gap = Persistence::default();
+        for f in 0..7 {
+            gap.record((f != 4).then(|| rot([-1.0, -1.1, 1.1])));
+        }
+        assert!(!gap.agrees(&now, 3, 3, tol));
+
+        // Carried across a 0.5° mount jump, the optima agree with the jumped correction only.
+        let l = rot([0.5, -0.5, 0.5]);
+        let mut jumped = Persistence::default();
+        for _ in 0..7 {
+            jumped.record(Some(now));
+        }
+        jumped.carry(&l);
+        assert!(jumped.agrees(&(l * now), 3, 3, tol));
+        assert!(!jumped.agrees(&now, 3, 3, tol));
+        steady.clear();
+        assert!(!steady.agrees(&now, 3, 2, tol));
+    }
+}
