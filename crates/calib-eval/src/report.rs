@@ -16,9 +16,12 @@ pub struct FrameRecord {
     pub state: String,
     pub stage: String,
     pub updated: bool,
-    /// The test that published the change (`window`, `repeated`, `newest-frame`, `newest-pair`,
+    /// The test that published the change (`window`, `newest-frame`,
     /// `odometry-jump`, `refinement`), or null when the estimate was held.
     pub update: Option<String>,
+    /// The verdict on the extrinsic in effect when the frame arrived (before this frame's update):
+    /// the frame's evidence says it is wrong (`FrameReport::miscalibrated`).
+    pub miscalibrated: bool,
     /// On a change: the mean per-axis rotation error (degrees) the replaced estimate has against this
     /// frame's truth, i.e. what holding it would have given.
     pub replaced_rot_err_mean_deg: Option<f64>,
@@ -370,6 +373,7 @@ mod tests {
             stage: "fine".into(),
             updated,
             update: updated.then(|| "window".into()),
+            miscalibrated: updated,
             replaced_rot_err_mean_deg: updated.then_some(1.0),
             odometry_proposal_rot_err_deg: None,
             update_ms: 1.0,

@@ -13,7 +13,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Bumped on every change of a type below or of a service's meaning.
-pub const SCHEMA_VERSION: u32 = 1;
+pub const SCHEMA_VERSION: u32 = 2;
 
 /// The service attribute key that carries [`SCHEMA_VERSION`].
 pub const SCHEMA_ATTRIBUTE: &str = "calib.schema_version";
@@ -161,6 +161,11 @@ pub struct Extrinsics {
     pub publish_stamp_ns: u64,
     /// Accepted extrinsic changes since the daemon started.
     pub accepted_updates: u64,
+    /// 1: the verdict on the extrinsic in effect when the newest frame arrived, before its update,
+    /// is that it was wrong (a correction was published on this frame, or a mount move the
+    /// odometry saw awaits the image's confirmation); 0: it holds, or no frame was judged.
+    pub miscalibrated: u32,
+    pub reserved: u32,
 }
 
 /// Evaluation only: the true extrinsic of a replayed scan (the calibration with the simulated drift).

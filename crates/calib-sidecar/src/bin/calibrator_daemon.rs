@@ -522,6 +522,8 @@ impl Outgoing {
             publish_stamp_ns: 0,
             // A resumed daemon counts on from its persisted updates, from its first message on.
             accepted_updates: ctx.accepted_before,
+            miscalibrated: 0,
+            reserved: 0,
         };
         set_pose(&mut msg, t);
         Outgoing { msg }
@@ -884,6 +886,7 @@ fn worker_loop(
         }
         m.confidence = rep.confidence;
         m.state = state_code(rep.state);
+        m.miscalibrated = u32::from(rep.miscalibrated);
         m.camera_sequence = ch.sequence;
         m.lidar_sequence = sh.sequence;
         m.window_first_lidar_sequence = window.front().copied().unwrap_or(sh.sequence);
@@ -914,6 +917,7 @@ fn worker_loop(
             state = rep.state.name(),
             confidence = format!("{:.2}", rep.confidence),
             update = rep.update.map_or("none", |u| u.name()),
+            miscalibrated = rep.miscalibrated,
             update_ms = format!("{:.1}", us(sh.publish_stamp_ns, t_pub) as f64 / 1e3),
             "frame"
         );

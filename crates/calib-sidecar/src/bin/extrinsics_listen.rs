@@ -154,6 +154,7 @@ fn describe(m: &Extrinsics, truths: &BTreeMap<u64, [f64; 16]>) -> Line {
         "T_cam_lidar": t.to_vec(),
         "confidence": m.confidence,
         "state": state_name(m.state),
+        "miscalibrated": m.miscalibrated != 0,
         "update_latency_us": latency_us,
         "accepted_updates": m.accepted_updates,
         "dropped_frames": m.dropped_frames,
