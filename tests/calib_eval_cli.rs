@@ -36,7 +36,7 @@ fn synthetic_run_writes_the_report_contract_and_plots() {
         "--paper-drift",
         "3",
         "--frames",
-        "6",
+        "12",
         "--skip",
         "0",
         "--out",
@@ -45,7 +45,7 @@ fn synthetic_run_writes_the_report_contract_and_plots() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let report = read_report(&out_dir);
     let frames = report["frames"].as_array().expect("frames array");
-    assert_eq!(frames.len(), 6);
+    assert_eq!(frames.len(), 12);
     for (k, f) in frames.iter().enumerate() {
         assert_eq!(f["frame"].as_u64(), Some(k as u64));
         assert!(
@@ -64,6 +64,16 @@ fn synthetic_run_writes_the_report_contract_and_plots() {
                 .contains(&f["state"].as_str().unwrap_or(""))
         );
         assert!(f["update_ms"].as_f64().is_some_and(|t| t > 0.0));
+        // A published correction is a verdict that the extrinsic it replaced was wrong.
+        let miscalibrated = f["miscalibrated"]
+            .as_bool()
+            .expect("a verdict on every frame");
+        assert!(miscalibrated || f["update"].is_null(), "frame {k}: {f}");
+        assert_eq!(
+            f["state"].as_str() == Some("correcting"),
+            miscalibrated,
+            "frame {k}: the state follows the verdict"
+        );
     }
     assert!(report["summary"]["rot_mean_deg"].is_number());
     assert_update_sources_add_up(frames, &report["summary"]);
@@ -71,7 +81,7 @@ fn synthetic_run_writes_the_report_contract_and_plots() {
         serde_json::from_slice(&std::fs::read(out_dir.join("drift.json")).expect("drift.json"))
             .expect("valid drift JSON");
     assert_events_add_up(frames, &report["summary"], &drift);
-    for png in ["error.png", "overlay_0000.png", "overlay_0005.png"] {
+    for png in ["error.png", "overlay_0000.png", "overlay_0011.png"] {
         let bytes = std::fs::read(out_dir.join(png)).unwrap_or_else(|_| panic!("{png} missing"));
         assert_eq!(&bytes[..4], b"\x89PNG", "{png} is not a PNG");
     }
@@ -82,14 +92,7 @@ fn synthetic_run_writes_the_report_contract_and_plots() {
 /// Every change names the test that published it and what it replaced, a held frame names neither,
 /// and the summary's per-source counts and means are those of the frames (all counted: `--skip 0`).
 fn assert_update_sources_add_up(frames: &[serde_json::Value], summary: &serde_json::Value) {
-    let names = [
-        "window",
-        "repeated",
-        "newest-frame",
-        "newest-pair",
-        "odometry-jump",
-        "refinement",
-    ];
+    let names = ["window", "newest-frame", "odometry-jump", "refinement"];
     let mut expect = std::collections::BTreeMap::<&str, (u64, u64, f64, f64)>::new();
     for f in frames {
         let updated = f["updated"].as_bool().expect("updated flag");
@@ -120,7 +123,7 @@ fn assert_update_sources_add_up(frames: &[serde_json::Value], summary: &serde_js
     }
     assert!(
         !expect.is_empty(),
-        "the drifted start must be corrected in six frames"
+        "the drifted start must be corrected in twelve frames"
     );
     let by = summary["updates_by_source"]
         .as_object()

@@ -27,6 +27,17 @@ pub fn run(source: &FrameSource, drift: &Drift, frames: usize) -> Run {
 
 /// [`run`] with a given estimator configuration.
 pub fn run_with(cfg: EstimatorConfig, source: &FrameSource, drift: &Drift, frames: usize) -> Run {
+    run_rings(cfg, source, drift, frames, 1)
+}
+
+/// [`run_with`] on every `keep`-th ring of each scan (`calib-eval --keep-rings`).
+pub fn run_rings(
+    cfg: EstimatorConfig,
+    source: &FrameSource,
+    drift: &Drift,
+    frames: usize,
+    keep: usize,
+) -> Run {
     let t_calib = source.t_calib();
     let mut est = Estimator::new(cfg, source.intrinsics(), t_calib);
     let mut out = Run {
@@ -39,6 +50,9 @@ pub fn run_with(cfg: EstimatorConfig, source: &FrameSource, drift: &Drift, frame
     };
     for f in 0..frames {
         let mut fr = source.load(f % source.len()).expect("frame loads");
+        if keep > 1 {
+            fr.scan = calib_datasets::keep_rings(&fr.scan, keep);
+        }
         let d = drift.at(f as u64);
         apply_drift(&mut fr.scan, &t_calib, &d);
         let truth = d * t_calib;
@@ -90,8 +104,18 @@ pub fn mean_axis_deg(errors: &[PoseError], skip: usize) -> f64 {
 /// The shared KITTI drive beside the repository. Panics (fails the test) when it is missing: the
 /// KITTI tests must never pass by skipping.
 pub fn kitti_drive() -> PathBuf {
-    let p =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/kitti/2011_09_26_drive_0013");
+    shared_kitti("2011_09_26_drive_0013")
+}
+
+/// The validation stretch: frames 36–71 of the same drive, never tuned on.
+pub fn kitti_validation_drive() -> PathBuf {
+    shared_kitti("2011_09_26_drive_0013_frames_036_071")
+}
+
+fn shared_kitti(name: &str) -> PathBuf {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/data/kitti")
+        .join(name);
     assert!(
         p.is_dir(),
         "KITTI drive missing at {} — the shared data must sit beside the repository (see README)",

@@ -195,13 +195,17 @@ fn bad_frames_over_ipc_are_dropped_counted_and_named_and_the_daemon_keeps_going(
     assert_eq!(listener.wait(Duration::from_secs(30)), Some(0));
     daemon.interrupt();
     let log = daemon.log_text();
+    let schema = format!(
+        "schema version {}, expected {SCHEMA_VERSION}",
+        SCHEMA_VERSION + 7
+    );
     for needle in [
         "header says 150 points, the payload holds 100",
         "point 42 has a non-finite coordinate",
         "scan has no points",
         "does not fit a payload",
         "camera info says",
-        "schema version 8, expected 1",
+        schema.as_str(),
         "duplicate LiDAR scan dropped",
     ] {
         assert!(log.contains(needle), "daemon log lacks {needle:?}:\n{log}");
@@ -401,7 +405,8 @@ fn a_schema_mismatch_refuses_to_connect_and_names_both_versions() {
     assert_eq!(code, Some(1));
     let log = daemon.log_text();
     assert!(
-        log.contains("schema version 999") && log.contains("schema version 1"),
+        log.contains("schema version 999")
+            && log.contains(&format!("schema version {SCHEMA_VERSION}")),
         "{log}"
     );
 }

@@ -143,8 +143,7 @@ fn kitti_drift_run_publishes_changes_that_help() {
     let r = run(&src, &drift, n);
     // Measured: 21 of 22 changes; the worst +0.33° geodesic (last round the same; three rounds
     // ago, whose refinement restarted at every step, one of +0.73°, into the scene's second mode
-    // at drive frames 6–8, where the image-only build goes too). The image-only paths' own
-    // bound is the 0.45° of the newest-pair run below, which runs with the odometry off.
+    // at drive frames 6–8, where the image-only build goes too).
     assert_changes_help("KITTI paper protocol seed 1", &r, 0.8, 0.4);
     assert_each_source_helps("KITTI paper protocol seed 1", &r, 0.05);
     // The protocol turns the mount every 10 frames; the odometry sees each turn on its own frame
@@ -165,32 +164,4 @@ fn kitti_drift_run_publishes_changes_that_help() {
         "only {} of the 10 steps caught on their own frame: {caught:?}",
         caught.len()
     );
-}
-
-/// The newest-pair test (off by default) on the same run, the odometry off: it publishes, its
-/// changes help, and the others still do. Measured with `step_pair_max_deg = 1.25`, this round's
-/// build: 19 of 20 changes better or within 0.1°, the worst +0.16° geodesic; an earlier round's
-/// build had one of +0.41° (the refinement at frame 44 into the scene's second mode, roll +0.83°
-/// and pitch −0.38° from the truth).
-#[test]
-fn kitti_newest_pair_publishes_changes_that_help() {
-    let src = FrameSource::kitti_raw(&kitti_drive()).expect("KITTI drive");
-    let n = src.len() * 3;
-    let drift = Drift::paper(1, n as u64);
-    // With the odometry on, it is the odometry proposal that catches the steps of the protocol's
-    // LiDAR-side drift; the pair test is for shifts it does not see, in the image-only build it was
-    // made for: the consecutive-window path on (off by default since the odometry catches the
-    // steps) and the translation held. Measured this round: 2 pair changes, both better (0.385° →
-    // 0.157°); with the translation estimate on, none on this seed.
-    let mut cfg = odometry_off(&src);
-    cfg.set("step_pair_max_deg", 1.25).expect("a known key");
-    cfg.set("repeat_frames", 3.0).expect("a known key");
-    cfg.set("translation_frames", 0.0).expect("a known key");
-    let r = run_with(cfg, &src, &drift, n);
-    assert!(
-        r.sources.contains(&Some(UpdateSource::NewestPair)),
-        "the newest-pair test never published on KITTI seed 1"
-    );
-    assert_changes_help("KITTI seed 1 with the newest-pair test", &r, 0.8, 0.45);
-    assert_each_source_helps("KITTI seed 1 with the newest-pair test", &r, 0.05);
 }

@@ -230,7 +230,7 @@ fn the_synthetic_demo_converges_through_three_processes() {
         .unwrap_or_else(|| panic!("no line for frame 5:\n{text}"));
     assert!(at_drift.contains("trans 2.0 cm"), "{at_drift}");
     assert!(
-        at_drift.contains("-1.000 +1.000 -1.000") || at_drift.contains("converged"),
+        at_drift.contains("-1.000 +1.000 -1.000") || at_drift.contains("correcting"),
         "{at_drift}"
     );
     let last = text
