@@ -355,12 +355,13 @@ mod tests {
     /// borders): past one chunk, with points behind the camera, beyond the image and on its border.
     fn frame_with_points_past_one_chunk() -> (WindowFrame, Intrinsics) {
         let (mut f, k) = frame_with_line();
+        let first = f.horizontal.lines;
         for i in 0..37 {
             let t = i as f32;
             f.horizontal.push_on_line(
                 [t * 0.05 - 0.9, t * 0.03 - 0.5, 10.0 - t * 0.4],
                 1.0 + t * 0.1,
-                i / 5,
+                first + i / 5,
             );
         }
         (f, k)
