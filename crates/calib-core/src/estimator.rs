@@ -403,7 +403,10 @@ impl EstimatorConfig {
             "min_vertical_span_deg" => self.lidar.min_vertical_span_deg = v as f32,
             "max_line_width_px" => self.lidar.max_line_width_px = v as f32,
             "deskew" => self.lidar.deskew = v != 0.0,
-            "image_delay_s" => self.lidar.image_delay_s = v,
+            "image_delay_s" => {
+                self.lidar.image_delay_s = v;
+                self.lidar.image_delay_known = true;
+            }
             "ndt_resolution_m" => self.ndt.resolution_m = v as f32,
             "ndt_voxel_m" => self.ndt.source_voxel_m = v as f32,
             "ndt_max_iterations" => self.ndt.max_iterations = v as usize,
@@ -1286,8 +1289,15 @@ impl Estimator {
             if moved.norm() > 1e-6 {
                 self.translation.restart();
             }
+            // The vehicle's displacement over the sweep, in the camera frame, where the time offset
+            // is not known (see `image_delay_known`); a sweep that moved less than one lattice step
+            // has no direction worth the name.
+            let d = self.accepted.rotation * self.local.motion().translation.vector;
+            let moved = (!self.cfg.lidar.image_delay_known
+                && d.norm() > self.cfg.translation_step_m)
+                .then(|| d / d.norm());
             self.translation
-                .observe(&self.frames[spare], &k, &self.accepted, alpha);
+                .observe(&self.frames[spare], &k, &self.accepted, alpha, moved);
             if report.update.is_none()
                 && let Some(p) = self.translation.proposal(
                     self.cfg.translation_min_frames,

@@ -77,6 +77,10 @@ pub struct LidarConfig {
     /// The moment the image shows, after the sensor faced `trigger_azimuth` (seconds): the sweep is
     /// de-skewed to it. 0 for a camera that exposes at the trigger (the synthetic street).
     pub image_delay_s: f64,
+    /// `image_delay_s` is the rig's, not a default: set by a KITTI folder, the synthetic street, or
+    /// a configured `image_delay_s`. When it is not, a translation along the direction of travel
+    /// cannot be told from a time offset, and the translation estimate holds it.
+    pub image_delay_known: bool,
     /// Score weight of a line point is `sqrt(jump / full_weight_jump_m)`, capped at 1; 0 weighs all
     /// points alike (the default: measured on the shared KITTI drive and the synthetic street, 4 m
     /// gave no gain and 10 m made both worse).
@@ -116,6 +120,7 @@ impl Default for LidarConfig {
             trigger_azimuth: 0.0,
             deskew: true,
             image_delay_s: 0.0,
+            image_delay_known: false,
             full_weight_jump_m: 0.0,
             min_vertical_span_deg: 1.3,
             max_horizontal_rings: 2,

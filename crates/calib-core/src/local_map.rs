@@ -126,6 +126,11 @@ impl LocalMap {
         self.odometry.ndt.clear_target();
     }
 
+    /// The last registration's motion: it maps the newest scan into the previous one's coordinates.
+    pub(crate) fn motion(&self) -> &Pose {
+        &self.odometry.motion
+    }
+
     /// The scan's line points, its registration onto the previous scan (de-skewed by the motion),
     /// and `merged`: the stored scans of the last sweeps' span in the newest one's coordinates.
     pub(crate) fn ingest(

@@ -15,8 +15,9 @@ use crate::score::{Stage, WindowFrame};
 
 /// The cells, their history of per-frame scores, and which cell is published.
 pub struct TranslationProfile {
-    /// Offsets of the cells from the initial translation (metres, camera frame).
+    /// Offsets of the cells from the initial translation (metres, camera frame), `step_m` apart.
     offsets: Vec<[f64; 3]>,
+    step_m: f64,
     /// Each cell's six lattice neighbours are cells too: a best cell that is not interior has not
     /// been bracketed.
     interior: Vec<bool>,
@@ -32,6 +33,10 @@ pub struct TranslationProfile {
     centre: usize,
     /// The newest frame's rotation compensation (see [`compensation`]).
     last_compensation: Matrix3<f64>,
+    /// Sum of the unit directions the vehicle moved in (camera frame) over the frames observed
+    /// since the last restart, and how many frames moved.
+    motion_sum: Vector3<f64>,
+    moved_frames: usize,
 }
 
 /// A proposed cell and its paired margin over the published one.
@@ -76,6 +81,7 @@ impl TranslationProfile {
             .collect();
         TranslationProfile {
             interior,
+            step_m,
             history: vec![0.0; rows * offsets.len()],
             sum: vec![0.0; offsets.len()],
             offsets,
@@ -85,6 +91,8 @@ impl TranslationProfile {
             current: centre,
             centre,
             last_compensation: Matrix3::zeros(),
+            motion_sum: Vector3::zeros(),
+            moved_frames: 0,
         }
     }
 
@@ -95,13 +103,27 @@ impl TranslationProfile {
         self.head = 0;
         self.sum.iter_mut().for_each(|s| *s = 0.0);
         self.current = self.centre;
+        self.motion_sum = Vector3::zeros();
+        self.moved_frames = 0;
     }
 
     /// Score `frame` (its thin map) at every cell, the rotation and the published translation's cell
-    /// taken from `published`.
-    pub fn observe(&mut self, frame: &WindowFrame, k: &Intrinsics, published: &Pose, alpha: f32) {
+    /// taken from `published`; `moved`: the direction the vehicle moved in over the frame's sweep
+    /// (unit, camera frame), when it moved.
+    pub fn observe(
+        &mut self,
+        frame: &WindowFrame,
+        k: &Intrinsics,
+        published: &Pose,
+        alpha: f32,
+        moved: Option<Vector3<f64>>,
+    ) {
         if self.rows == 0 {
             return;
+        }
+        if let Some(u) = moved {
+            self.motion_sum += u;
+            self.moved_frames += 1;
         }
         let g = self.offsets.len();
         if self.len == self.rows {
@@ -139,10 +161,20 @@ impl TranslationProfile {
         if self.rows == 0 || self.len < min_frames.max(2) {
             return None;
         }
+        // Along the direction the vehicle drives, a translation looks like a time offset between
+        // the LiDAR and the image (the scene moves by speed × offset): at constant speed the
+        // frames cannot tell the two apart, so the translation is held there and only the cells
+        // beside the published one across the motion compete. With a JSON initial extrinsic (no
+        // KITTI image delay) it moved 6 cm forward on the development stretch, nothing drifting.
+        let cur = vec3(self.offsets[self.current]);
+        let along = self.motion_direction();
+        let across = |o: &[f64; 3]| {
+            along.is_none_or(|u| (vec3(*o) - cur).dot(&u).abs() <= 0.5 * self.step_m)
+        };
         // Ties keep the published cell.
         let mut best = self.current;
         for (i, &s) in self.sum.iter().enumerate() {
-            if s > self.sum[best] {
+            if s > self.sum[best] && across(&self.offsets[i]) {
                 best = i;
             }
         }
@@ -180,6 +212,14 @@ impl TranslationProfile {
             shift,
             z: margin,
         })
+    }
+
+    /// The direction the vehicle drove in over the observed frames, when it drove in one: their
+    /// unit directions agree to a mean resultant length of at least one half.
+    fn motion_direction(&self) -> Option<Vector3<f64>> {
+        let n = self.moved_frames as f64;
+        let r = self.motion_sum.norm();
+        (n > 0.0 && r >= 0.5 * n).then(|| self.motion_sum / r)
     }
 
     /// `published` moved by a proposal, with the rotation that keeps the newest frame's lines where
@@ -346,14 +386,17 @@ mod tests {
 
     /// Published 4 cm off sideways and 2 cm up, with the rotation a window search would have found
     /// there (the far lines in place), so only the near lines are off; 12 frames observed by cells
-    /// within `radius_m`.
-    fn observed_off_the_truth(radius_m: f64) -> (TranslationProfile, Vector3<f64>) {
+    /// within `radius_m`, the vehicle moving along `moved`.
+    fn observed_off_the_truth(
+        radius_m: f64,
+        moved: Option<Vector3<f64>>,
+    ) -> (TranslationProfile, Vector3<f64>) {
         let truth = Pose::identity();
         let off = Vector3::new(0.04, -0.02, 0.0);
         let published = at_cell(&truth, &compensation(&frame(0), &truth), off);
         let mut profile = TranslationProfile::new(radius_m, 0.02, 40);
         for j in 0..12 {
-            profile.observe(&frame(j), &K, &published, 0.65);
+            profile.observe(&frame(j), &K, &published, 0.65, moved);
         }
         (profile, off)
     }
@@ -361,7 +404,8 @@ mod tests {
     #[test]
     fn the_profile_finds_a_lateral_offset_from_parallax() {
         let truth = Pose::identity();
-        let (profile, off) = observed_off_the_truth(0.08);
+        // Driving forward (camera z) leaves a sideways and vertical offset to be found.
+        let (profile, off) = observed_off_the_truth(0.08, Some(Vector3::z()));
         let p = profile
             .proposal(10, 0.03, 3.0)
             .expect("the near lines' offset is found");
@@ -378,7 +422,7 @@ mod tests {
         // At the truth, nothing to propose.
         let mut still = TranslationProfile::new(0.06, 0.02, 40);
         for j in 0..12 {
-            still.observe(&frame(j), &K, &truth, 0.65);
+            still.observe(&frame(j), &K, &truth, 0.65, None);
         }
         assert!(still.proposal(10, 0.01, 3.0).is_none());
     }
@@ -387,7 +431,19 @@ mod tests {
     fn an_optimum_past_the_rim_is_held() {
         // The same 4.5 cm offset with cells only 4 cm out: the best cell is on the rim, where the
         // frames would go further if they could; it is not proposed.
-        let (profile, _) = observed_off_the_truth(0.04);
+        let (profile, _) = observed_off_the_truth(0.04, None);
         assert!(profile.proposal(10, 0.01, 3.0).is_none());
+    }
+
+    #[test]
+    fn the_translation_along_the_motion_is_held() {
+        // Driving sideways (camera x): the 4 cm sideways part looks like a time offset and stays;
+        // the 2 cm vertical part is still found.
+        let (profile, off) = observed_off_the_truth(0.08, Some(Vector3::x()));
+        let p = profile
+            .proposal(10, 0.01, 3.0)
+            .expect("the vertical offset is found");
+        assert_eq!(p.shift[0], 0.0, "{p:?}");
+        assert!((p.shift[1] + off[1]).abs() < 0.011, "{p:?}");
     }
 }

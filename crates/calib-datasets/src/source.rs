@@ -90,6 +90,7 @@ impl FrameSource {
             FrameSource::Kitti(_) => KITTI_IMAGE_DELAY_S,
             FrameSource::Synthetic { .. } => 0.0,
         };
+        cfg.lidar.image_delay_known = true;
         cfg
     }
 

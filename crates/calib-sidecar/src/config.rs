@@ -86,11 +86,13 @@ pub fn read_config(
 
 /// The estimator's defaults for the rig `--initial-extrinsic` names: a KITTI drive folder's rig has
 /// its camera's timing ([`calib_datasets::KITTI_IMAGE_DELAY_S`]); a JSON file says nothing about
-/// timing (set `image_delay_s` in `[estimator]`).
+/// timing (set `image_delay_s` in `[estimator]`): until it is set, the translation along the
+/// direction of travel is held.
 pub fn rig_defaults(initial_extrinsic: Option<&Path>) -> EstimatorConfig {
     let mut cfg = EstimatorConfig::default();
     if initial_extrinsic.is_some_and(Path::is_dir) {
         cfg.lidar.image_delay_s = calib_datasets::KITTI_IMAGE_DELAY_S;
+        cfg.lidar.image_delay_known = true;
     }
     cfg
 }
@@ -176,11 +178,13 @@ mod tests {
         assert_eq!(rig_defaults(None).lidar.image_delay_s, 0.0);
         let json = Path::new("extrinsic.json");
         assert_eq!(rig_defaults(Some(json)).lidar.image_delay_s, 0.0);
+        assert!(!rig_defaults(Some(json)).lidar.image_delay_known);
         let folder = std::env::temp_dir();
         assert_eq!(
             rig_defaults(Some(&folder)).lidar.image_delay_s,
             calib_datasets::KITTI_IMAGE_DELAY_S
         );
+        assert!(rig_defaults(Some(&folder)).lidar.image_delay_known);
     }
 
     #[test]
@@ -198,8 +202,11 @@ mod tests {
         assert_eq!(e.gate_z, 6.0);
         // The rig's defaults hold where the file is silent, and give way where it speaks.
         assert_eq!(e.lidar.image_delay_s, 0.005);
+        assert!(!e.lidar.image_delay_known);
         let (_, e) = parse_config(p, "[estimator]\nimage_delay_s = 0.002\n", base).expect("valid");
         assert_eq!(e.lidar.image_delay_s, 0.002);
+        // A configured offset is the rig's: the translation along the travel is free again.
+        assert!(e.lidar.image_delay_known);
         let bad = parse_config(
             p,
             "[daemon]\n\npair_tolerance = 20\n",
