@@ -327,3 +327,45 @@ fn the_daemon_resumes_from_its_persisted_state_and_survives_a_corrupt_one() {
     assert!(difference(&matrix(&m), &init).0 < 1e-9, "{m}");
     daemon.interrupt();
 }
+
+/// A user's rig as the daemon first sees it: the initial extrinsic as a JSON file, which says nothing
+/// about the camera's timing, and nothing drifting. The calibration must stay put (the generalisation
+/// issue: within 0.25° and 2 cm). Measured: no change published over 3 loops (before the
+/// translation was held along the travel where the offset is unknown: a 6.0 cm forward move; the
+/// build before that, 7.2 cm and 0.21°).
+#[test]
+fn a_json_initial_extrinsic_with_nothing_drifting_stays_calibrated() {
+    let _serial = serial();
+    let drive = kitti_drive();
+    let scene = Scene::new("json");
+    let source = calib_datasets::FrameSource::kitti_raw(&drive).expect("KITTI drive opens");
+    let calib = scene.path("calib.json");
+    write_extrinsic(&calib, &source.t_calib());
+    let mut daemon = scene.daemon("daemon.log", &calib, &["--reset"]);
+    let total = 3 * source.len();
+    let (mut listener, jsonl) =
+        scene.listener("extrinsics", &["--until-frame", &(total - 1).to_string()]);
+    let drive_s = drive.display().to_string();
+    let mut replay = scene.spawn(
+        "kitti-replay",
+        "replay.log",
+        // 4 Hz, as the offline comparison above: the listener waits for the last frame.
+        &["--kitti-raw", &drive_s, "--loops", "3", "--rate", "4"],
+    );
+    replay.succeeds(Duration::from_secs(120));
+    listener.succeeds(Duration::from_secs(60));
+    daemon.interrupt();
+    let lines = json_lines(&jsonl);
+    assert!(lines.len() > total / 2, "{} messages", lines.len());
+    let t_calib = calib_core::geometry::pose_to_row_major(&source.t_calib());
+    for l in &lines {
+        let (deg, m) = difference(&matrix(l), &t_calib);
+        assert!(
+            deg <= 0.25 && m <= 0.02,
+            "frame {}: {deg:.3}° / {:.1} cm from the calibration ({})",
+            l["frame"],
+            m * 100.0,
+            l["state"]
+        );
+    }
+}
