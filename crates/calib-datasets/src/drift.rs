@@ -134,15 +134,7 @@ impl Drift {
         every: u64,
     ) -> Self {
         let mut rng = SplitMix(seed);
-        let mut sign = || if rng.next_u64() & 1 == 0 { 1.0 } else { -1.0 };
-        let r = rot_deg.to_radians();
-        let (s0, s1, s2) = (sign(), sign(), sign());
-        let mut dir = nalgebra::Vector3::new(0.0, 0.0, 0.0);
-        while dir.norm() < 0.1 {
-            dir = nalgebra::Vector3::new(rng.unit() - 0.5, rng.unit() - 0.5, rng.unit() - 0.5);
-        }
-        let t = dir.normalize() * trans_m;
-        let mut d = delta_pose(&Delta::new(s0 * r, s1 * r, s2 * r, t.x, t.y, t.z));
+        let mut d = protocol_start(&mut rng, rot_deg, trans_m);
         let mut events = vec![(0, d)];
         let mut f = every;
         while every > 0 && f < frames {
@@ -173,14 +165,7 @@ impl Drift {
         // A stream of its own: the same seed as a paper protocol gives another start.
         let mut rng = SplitMix(seed ^ 0xA5A5_0F0F_5A5A_F0F0);
         let sign = |rng: &mut SplitMix| if rng.next_u64() & 1 == 0 { 1.0 } else { -1.0 };
-        let r = 1f64.to_radians();
-        let (s0, s1, s2) = (sign(&mut rng), sign(&mut rng), sign(&mut rng));
-        let mut dir = nalgebra::Vector3::new(0.0, 0.0, 0.0);
-        while dir.norm() < 0.1 {
-            dir = nalgebra::Vector3::new(rng.unit() - 0.5, rng.unit() - 0.5, rng.unit() - 0.5);
-        }
-        let t = dir.normalize() * 0.05;
-        let mut d = delta_pose(&Delta::new(s0 * r, s1 * r, s2 * r, t.x, t.y, t.z));
+        let mut d = protocol_start(&mut rng, 1.0, 0.05);
         let mut events = vec![(0, d)];
         let mut f = 10;
         while f < frames {
@@ -192,6 +177,20 @@ impl Drift {
         }
         Drift { events }
     }
+}
+
+/// The protocols' start: `rot_deg` about each camera axis with random signs, and `trans_m` in a
+/// random direction.
+fn protocol_start(rng: &mut SplitMix, rot_deg: f64, trans_m: f64) -> Pose {
+    let r = rot_deg.to_radians();
+    let mut sign = || if rng.next_u64() & 1 == 0 { 1.0 } else { -1.0 };
+    let (s0, s1, s2) = (sign(), sign(), sign());
+    let mut dir = nalgebra::Vector3::new(0.0, 0.0, 0.0);
+    while dir.norm() < 0.1 {
+        dir = nalgebra::Vector3::new(rng.unit() - 0.5, rng.unit() - 0.5, rng.unit() - 0.5);
+    }
+    let t = dir.normalize() * trans_m;
+    delta_pose(&Delta::new(s0 * r, s1 * r, s2 * r, t.x, t.y, t.z))
 }
 
 /// SplitMix64: a few lines of seeded randomness for the drift protocol and the synthetic world.

@@ -267,12 +267,16 @@ fn run(args: Args) -> Result<()> {
                     .with_context(|| format!("reading {}", files.scan.display()))?;
                 let n = check_velodyne_bin(&bytes)
                     .map_err(|e| anyhow::anyhow!("{}: {e}", files.scan.display()))?;
-                let kept = kept_ring_indices(n, |i| velodyne_point(&bytes, i), args.keep_rings);
+                // Every point unless rings are dropped: no index list for the whole scan then.
+                let kept = (args.keep_rings > 1)
+                    .then(|| kept_ring_indices(n, |i| velodyne_point(&bytes, i), args.keep_rings));
+                let count = kept.as_ref().map_or(n, Vec::len);
                 sleep_until(image_due + lag);
                 // Parsed, drifted and written into shared memory in one pass.
                 producer
-                    .publish_scan_with(kept.len(), stamp_ns, |i| {
-                        m.apply(velodyne_point(&bytes, kept[i] as usize))
+                    .publish_scan_with(count, stamp_ns, |i| {
+                        let i = kept.as_ref().map_or(i, |k| k[i] as usize);
+                        m.apply(velodyne_point(&bytes, i))
                     })
                     .with_context(|| format!("{}", files.scan.display()))?;
             }
