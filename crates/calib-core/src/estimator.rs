@@ -2,6 +2,7 @@
 
 use nalgebra::Matrix6;
 
+use crate::camera::Camera;
 use crate::geometry::{Delta, Intrinsics, Pose, Projection, perturb, pose_delta};
 use crate::image_features::{
     ImageConfig, ImageError, ImageFeatures, ImageStats, ImageView, ScoreMap, ScoreMaps,
@@ -681,7 +682,15 @@ impl RefineAhead {
 const ROW_MARGIN_PX: f32 = 60.0;
 
 impl Estimator {
+    /// The estimator of a rectified (pinhole) camera.
     pub fn new(cfg: EstimatorConfig, k: Intrinsics, initial: Pose) -> Self {
+        Self::with_camera(cfg, &Camera::pinhole(k), initial)
+    }
+
+    /// The estimator of any camera: a distorted one's images are resampled into the pinhole view of
+    /// the same `K` first, and the search projects through that `K` (see [`crate::camera`]).
+    pub fn with_camera(cfg: EstimatorConfig, camera: &Camera, initial: Pose) -> Self {
+        let k = camera.k;
         let (w, h) = (k.width as usize, k.height as usize);
         // Wide maps for the frames the score window may hold and the spare only: the refinement's
         // older frames are scored on the thin maps alone (see `pass_coarse_maps`).
@@ -697,7 +706,7 @@ impl Estimator {
             })
             .collect();
         Estimator {
-            image: ImageFeatures::new(k.width, k.height, cfg.image.clone()),
+            image: ImageFeatures::with_camera(camera, cfg.image.clone()),
             local: LocalMap::new(&cfg),
             frames,
             order: Vec::with_capacity(cfg.kept_frames()),
@@ -800,6 +809,12 @@ impl Estimator {
     }
 
     /// The kept image segments of the last image.
+    /// The grayscale the last image's lines were found in (for a distorted camera, its undistorted
+    /// view), `width × height` of the intrinsics.
+    pub fn view_gray(&self) -> &[u8] {
+        self.image.gray()
+    }
+
     pub fn segments(&self) -> &[[f32; 4]] {
         self.image.segments()
     }

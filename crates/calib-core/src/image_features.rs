@@ -6,6 +6,7 @@
 //! - coarse map `exp(-d / coarse_tau_px)`: wide, slowly decaying, pulls from ~2° away;
 //! - fine map `exp(-d² / (2 fine_sigma_px²))`: thin and steep, resolves ~0.1°.
 
+use crate::camera::{Camera, Undistortion};
 use crate::lsd::LineDetector;
 
 /// Pixel layouts the estimator accepts.
@@ -328,6 +329,8 @@ pub struct ImageFeatures {
     lsd_offset: f64,
     /// What [`ImageFeatures::detect`] left for [`ImageFeatures::render`]: segments found, first row.
     detected: Option<(usize, usize)>,
+    /// A distorted camera's map into the pinhole view, and its raw grayscale.
+    undistort: Option<(Undistortion, Vec<u8>)>,
 }
 
 /// Scratch of one class: the 1-D transform's envelope, and the box means' row sums and
@@ -412,7 +415,20 @@ impl ImageFeatures {
             ],
             lsd_offset: lsd_subsample_offset(cfg_scale),
             detected: None,
+            undistort: None,
         }
+    }
+
+    /// The stage for a camera with lens distortion: each image is resampled into the pinhole view of
+    /// the same size and `K` first (see [`crate::camera`]), and segments along the view's edge
+    /// without pixels are dropped.
+    pub fn with_camera(camera: &Camera, cfg: ImageConfig) -> Self {
+        let mut s = Self::new(camera.k.width, camera.k.height, cfg);
+        if camera.model.is_distorted() {
+            let n = s.width * s.height;
+            s.undistort = Some((Undistortion::new(camera), vec![0; n]));
+        }
+        s
     }
 
     pub fn config(&self) -> &ImageConfig {
@@ -526,6 +542,11 @@ impl ImageFeatures {
                 if !inside(s.x1, y1) && !inside(s.x2, y2) {
                     continue;
                 }
+                if let Some((map, _)) = &self.undistort
+                    && along_no_pixels(map, [s.x1, y1, s.x2, y2])
+                {
+                    continue;
+                }
                 self.segments
                     .push([s.x1 - off, y1 - off, s.x2 - off, y2 - off]);
             }
@@ -587,19 +608,11 @@ impl ImageFeatures {
     }
 
     fn fill_gray(&mut self, image: &ImageView<'_>) {
-        let w = self.width;
-        for y in 0..self.height {
-            let row = &image.data[y * image.stride..];
-            let out = &mut self.gray[y * w..(y + 1) * w];
-            match image.format {
-                PixelFormat::Gray8 => out.copy_from_slice(&row[..w]),
-                PixelFormat::Rgb8 => {
-                    for (x, o) in out.iter_mut().enumerate() {
-                        let p = &row[3 * x..3 * x + 3];
-                        // ITU-R BT.601 luma in integer arithmetic.
-                        *o = ((77 * p[0] as u32 + 150 * p[1] as u32 + 29 * p[2] as u32) >> 8) as u8;
-                    }
-                }
+        match &mut self.undistort {
+            None => fill_gray(image, self.width, self.height, &mut self.gray),
+            Some((map, raw)) => {
+                fill_gray(image, self.width, self.height, raw);
+                map.remap(raw, &mut self.gray);
             }
         }
     }
@@ -658,6 +671,39 @@ impl ImageFeatures {
             row_start,
         );
     }
+}
+
+/// An image's grayscale into `out` (`w × h`).
+fn fill_gray(image: &ImageView<'_>, w: usize, h: usize, out: &mut [u8]) {
+    for y in 0..h {
+        let row = &image.data[y * image.stride..];
+        let out = &mut out[y * w..(y + 1) * w];
+        match image.format {
+            PixelFormat::Gray8 => out.copy_from_slice(&row[..w]),
+            PixelFormat::Rgb8 => {
+                for (x, o) in out.iter_mut().enumerate() {
+                    let p = &row[3 * x..3 * x + 3];
+                    // ITU-R BT.601 luma in integer arithmetic.
+                    *o = ((77 * p[0] as u32 + 150 * p[1] as u32 + 29 * p[2] as u32) >> 8) as u8;
+                }
+            }
+        }
+    }
+}
+
+/// Whether more than a quarter of a segment lies within reach of the view's region without pixels: the
+/// edge of the black border is a strong gradient, not a line of the scene. A real line that runs into
+/// the border keeps most of its length.
+fn along_no_pixels(map: &Undistortion, s: [f32; 4]) -> bool {
+    let (dx, dy) = (s[2] - s[0], s[3] - s[1]);
+    let n = ((dx * dx + dy * dy).sqrt() / 2.0).ceil().max(1.0) as usize;
+    let near = (0..=n)
+        .filter(|&i| {
+            let t = i as f32 / n as f32;
+            map.near_invalid(s[0] + t * dx, s[1] + t * dy)
+        })
+        .count();
+    4 * near > n + 1
 }
 
 /// One orientation class below `row_start`: the exact distance transform of its line image, then its

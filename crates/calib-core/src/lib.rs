@@ -6,6 +6,7 @@
 //!
 //! Frame convention: the extrinsic is `T_cam_lidar`, mapping LiDAR points into the rectified camera
 //! frame: `pixel ~ K · T_cam_lidar · X`.
+pub mod camera;
 pub mod estimator;
 pub mod geometry;
 pub mod image_features;
@@ -18,6 +19,7 @@ pub mod score;
 pub mod search;
 pub mod translation;
 
+pub use camera::{Camera, CameraModel, Undistortion};
 pub use estimator::{
     CalibrationState, Estimator, EstimatorConfig, FrameReport, ImageStage, LidarStage,
     LocalMapStatus, Prepared, SetError, UnknownKey, UpdateError, UpdateSource,
