@@ -6,6 +6,7 @@
 //!
 //! Frame convention: the extrinsic is `T_cam_lidar`, mapping LiDAR points into the rectified camera
 //! frame: `pixel ~ K · T_cam_lidar · X`.
+pub mod beams;
 pub mod camera;
 pub mod estimator;
 pub mod geometry;

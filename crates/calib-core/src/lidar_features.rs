@@ -5,6 +5,7 @@
 //! a car, the lower edge of a balcony). "Vertical" line points jump *along a ring* (poles, trunks,
 //! building corners). They are kept in separate clouds so the score can weight them (α).
 
+use crate::beams::Beams;
 use crate::geometry::{Intrinsics, Pose, Projection};
 
 /// A borrowed LiDAR scan in scan order, points `[x, y, z, intensity]` in the LiDAR frame (metres).
@@ -323,6 +324,8 @@ pub struct LidarFeatures {
     max_points: usize,
     ring_of: Vec<u16>,
     ring_elev_sum: Vec<f64>,
+    /// Each point's elevation (radians), for the ring test.
+    elev: Vec<f32>,
     ring_count: Vec<u32>,
     ring_rank: Vec<u16>,
     cell: Vec<u32>,
@@ -335,6 +338,8 @@ pub struct LidarFeatures {
     members: Vec<u32>,
     /// Mean elevation step between adjacent rows (radians).
     ring_spacing: f32,
+    /// The rings of clouds in no scan order.
+    beams: Beams,
 }
 
 /// Candidate kinds by the side their background lies on: the ring above / below (horizontal line
@@ -355,6 +360,7 @@ impl LidarFeatures {
             max_points,
             ring_of: vec![0; max_points],
             ring_elev_sum: vec![0.0; MAX_RINGS],
+            elev: vec![0.0; max_points],
             ring_count: vec![0; MAX_RINGS],
             ring_rank: vec![0; MAX_RINGS],
             cell: vec![NONE; cells],
@@ -365,6 +371,7 @@ impl LidarFeatures {
             stack: Vec::with_capacity(cells),
             members: Vec::with_capacity(cells),
             ring_spacing: 0.007,
+            beams: Beams::new(),
         }
     }
 
@@ -500,6 +507,18 @@ impl LidarFeatures {
         let mut rings = 0;
         if self.cfg.ring_mode == RingMode::ScanOrder {
             rings = self.rings_from_order(pts);
+            // Wraps of the azimuth make rings only in a ring-major scan: a shuffled or merged cloud
+            // wraps too, into "rings" that span the whole field of view.
+            if rings >= 2 && !self.ring_stats(pts, rings) {
+                rings = 0;
+            }
+        }
+        let mut stats_current = rings >= 2;
+        if rings < 2 && self.cfg.ring_mode == RingMode::ScanOrder {
+            let near = self.cfg.min_range_m * 1.5;
+            rings = self
+                .beams
+                .assign(pts, near, MAX_RINGS, &mut self.ring_of[..pts.len()]);
         }
         if rings < 2 {
             let (count, lo, hi) = match self.cfg.ring_mode {
@@ -515,17 +534,10 @@ impl LidarFeatures {
                 ),
             };
             rings = self.rings_from_elevation(pts, count as usize, lo, hi);
+            stats_current = false;
         }
-        // Sort rings by mean elevation, highest first.
-        self.ring_elev_sum[..rings].fill(0.0);
-        self.ring_count[..rings].fill(0);
-        for (i, p) in pts.iter().enumerate() {
-            let e = p[2].atan2((p[0] * p[0] + p[1] * p[1]).sqrt());
-            if e.is_finite() {
-                let r = self.ring_of[i] as usize;
-                self.ring_elev_sum[r] += e as f64;
-                self.ring_count[r] += 1;
-            }
+        if !stats_current {
+            self.ring_stats(pts, rings);
         }
         let mut order = [0u16; MAX_RINGS];
         for (i, o) in order.iter_mut().enumerate().take(rings) {
@@ -562,6 +574,45 @@ impl LidarFeatures {
             cols
         };
         (rings, cols)
+    }
+
+    /// Each ring's mean elevation (into `ring_elev_sum` / `ring_count`); whether the rings are
+    /// rings: most points (in the cloud's order) lie within half a ring step of the elevation of the
+    /// point before them on the same ring. Along a ring of a spinning sensor the elevation changes
+    /// slowly (by the beam's offset from the origin, or a tilted frame's sine over the azimuth), while
+    /// a "ring" cut from a cloud in no scan order jumps across the field of view from point to point.
+    fn ring_stats(&mut self, pts: &[[f32; 4]], rings: usize) -> bool {
+        self.ring_elev_sum[..rings].fill(0.0);
+        self.ring_count[..rings].fill(0);
+        for (i, p) in pts.iter().enumerate() {
+            let e = p[2].atan2((p[0] * p[0] + p[1] * p[1]).sqrt());
+            self.elev[i] = e;
+            if e.is_finite() {
+                let r = self.ring_of[i] as usize;
+                self.ring_elev_sum[r] += e as f64;
+                self.ring_count[r] += 1;
+            }
+        }
+        let (mut lo, mut hi, mut n) = (f64::INFINITY, f64::NEG_INFINITY, 0usize);
+        for r in 0..rings {
+            if self.ring_count[r] > 0 {
+                let mean = self.ring_elev_sum[r] / self.ring_count[r] as f64;
+                (lo, hi, n) = (lo.min(mean), hi.max(mean), n + 1);
+            }
+        }
+        if n < 2 {
+            return false;
+        }
+        let half_step = (0.5 * (hi - lo) / (n - 1) as f64) as f32;
+        let (mut pairs, mut smooth) = (0usize, 0usize);
+        for i in 1..pts.len() {
+            let (a, b) = (self.elev[i - 1], self.elev[i]);
+            if self.ring_of[i] == self.ring_of[i - 1] && a.is_finite() && b.is_finite() {
+                pairs += 1;
+                smooth += usize::from((a - b).abs() < half_step);
+            }
+        }
+        2 * smooth > pairs
     }
 
     fn rings_from_order(&mut self, pts: &[[f32; 4]]) -> usize {
