@@ -928,6 +928,10 @@ impl Estimator {
         } = prepared;
         self.kept_recent <<= 1;
         self.shifted_recent <<= 1;
+        let travel_m = match local_map {
+            LocalMapStatus::Registered { step_m, .. } => step_m,
+            LocalMapStatus::Reset(_) => 0.0,
+        };
         let odometry_jump = match local_map {
             LocalMapStatus::Registered { jump, .. } => jump,
             LocalMapStatus::Reset(_) => {
@@ -1311,8 +1315,10 @@ impl Estimator {
             let moved = (!self.cfg.lidar.image_delay_known
                 && d.norm() > self.cfg.translation_step_m)
                 .then(|| d / d.norm());
-            self.translation
-                .observe(&self.frames[spare], &k, &self.accepted, alpha, moved);
+            if crate::persistence::new_view(travel_m, self.cfg.window * self.cfg.persist_windows) {
+                self.translation
+                    .observe(&self.frames[spare], &k, &self.accepted, alpha, moved);
+            }
             if report.update.is_none()
                 && let Some(p) = self.translation.proposal(
                     self.cfg.translation_min_frames,
@@ -1352,9 +1358,9 @@ impl Estimator {
         match carry {
             Some((l, _)) => {
                 self.persistence.carry(&l);
-                self.persistence.record(None);
+                self.persistence.record(None, travel_m);
             }
-            None => self.persistence.record(window_optimum),
+            None => self.persistence.record(window_optimum, travel_m),
         }
         report.extrinsic = self.accepted;
         report.confidence = self.confidence;
