@@ -88,6 +88,17 @@ pub fn read_png(path: &Path) -> Result<Image, ReadError> {
 pub fn decode_png(bytes: &[u8]) -> Result<Image, String> {
     let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
         .map_err(|e| format!("not a valid PNG: {e}"))?;
+    to_image(img)
+}
+
+/// A PNG or a JPEG, told apart by content.
+pub fn decode_image(bytes: &[u8]) -> Result<Image, String> {
+    let img =
+        image::load_from_memory(bytes).map_err(|e| format!("not a valid PNG or JPEG: {e}"))?;
+    to_image(img)
+}
+
+fn to_image(img: image::DynamicImage) -> Result<Image, String> {
     let (width, height) = (img.width(), img.height());
     if width == 0 || height == 0 {
         return Err("image has zero size".into());

@@ -5,8 +5,12 @@ use std::path::Path;
 use calib_core::EstimatorConfig;
 use calib_core::geometry::{Intrinsics, Pose};
 
+use calib_core::Camera;
+
 use crate::error::ReadError;
+use crate::frames_dir::FramesDir;
 use crate::kitti::{Image, RawDrive, read_png, read_velodyne_bin};
+use crate::rig::Rig;
 use crate::synthetic::SyntheticWorld;
 
 /// A loaded frame.
@@ -23,6 +27,8 @@ pub struct Frame {
 #[derive(Clone, Debug)]
 pub enum FrameSource {
     Kitti(RawDrive),
+    /// A folder of frames with its rig.
+    Folder(Box<FramesDir>),
     Synthetic {
         world: Box<SyntheticWorld>,
         frames: usize,
@@ -56,13 +62,18 @@ impl std::error::Error for SourceError {}
 pub const KITTI_IMAGE_DELAY_S: f64 = 0.005;
 
 impl FrameSource {
-    /// The frames a tool replays: the KITTI raw drive at `kitti` (all of it, or `--frames A..B`), else
-    /// `--frames N` (default 60) frames of the synthetic street of `synthetic_seed`.
+    /// The frames a tool replays: the KITTI raw drive at `kitti` or the `folder` of frames
+    /// `(rig, dir)` (all of it, or `--frames A..B`), else `--frames N` (default 60) frames of the
+    /// synthetic street of `synthetic_seed`.
     pub fn select(
         kitti: Option<&Path>,
+        folder: Option<(&Path, &Path)>,
         synthetic_seed: u64,
         frames: Option<&str>,
     ) -> Result<(Self, std::ops::Range<usize>), SourceError> {
+        if let Some((rig, dir)) = folder {
+            return Self::folder(rig, dir, frames);
+        }
         match kitti {
             Some(dir) => {
                 let src = Self::kitti_raw(dir).map_err(SourceError::Read)?;
@@ -81,23 +92,53 @@ impl FrameSource {
         }
     }
 
+    /// The frames of a folder (`--frames-dir`) with the rig of `--rig`, all of them or `--frames
+    /// A..B`.
+    pub fn folder(
+        rig: &Path,
+        dir: &Path,
+        frames: Option<&str>,
+    ) -> Result<(Self, std::ops::Range<usize>), SourceError> {
+        let rig = Rig::read(rig).map_err(SourceError::Read)?;
+        let src = FrameSource::Folder(Box::new(
+            FramesDir::open(dir, rig).map_err(SourceError::Read)?,
+        ));
+        let range = parse_frame_range(frames, src.len()).map_err(SourceError::Frames)?;
+        Ok((src, range))
+    }
+
     /// The estimator's defaults with this source's sensor timing: the moment its images show after
     /// the LiDAR faced the camera (see [`KITTI_IMAGE_DELAY_S`]; the synthetic camera exposes at
-    /// that moment).
+    /// that moment; a rig's `time_offset_s`, when it has one), and, for a rig, the azimuth the
+    /// LiDAR faces the camera at (its optical axis in the LiDAR frame).
     pub fn estimator_config(&self) -> EstimatorConfig {
         let mut cfg = EstimatorConfig::default();
-        cfg.lidar.image_delay_s = match self {
-            FrameSource::Kitti(_) => KITTI_IMAGE_DELAY_S,
-            FrameSource::Synthetic { .. } => 0.0,
+        let delay = match self {
+            FrameSource::Kitti(_) => Some(KITTI_IMAGE_DELAY_S),
+            FrameSource::Synthetic { .. } => Some(0.0),
+            FrameSource::Folder(f) => {
+                cfg.lidar.trigger_azimuth = camera_azimuth(&f.rig.t_cam_lidar);
+                f.rig.time_offset_s
+            }
         };
-        cfg.lidar.image_delay_known = true;
+        cfg.lidar.image_delay_s = delay.unwrap_or(0.0);
+        cfg.lidar.image_delay_known = delay.is_some();
         cfg
+    }
+
+    /// The camera: KITTI's and the synthetic street's are rectified pinholes.
+    pub fn camera(&self) -> Camera {
+        match self {
+            FrameSource::Folder(f) => f.rig.camera,
+            _ => Camera::pinhole(self.intrinsics()),
+        }
     }
 
     /// Capture time of frame `j` (seconds), without loading it.
     pub fn stamp_s(&self, j: usize) -> f64 {
         match self {
             FrameSource::Kitti(d) => d.frames[j].stamp_s,
+            FrameSource::Folder(d) => d.frames[j].stamp_s,
             FrameSource::Synthetic { world, .. } => world.stamp_s(j),
         }
     }
@@ -116,6 +157,7 @@ impl FrameSource {
     pub fn len(&self) -> usize {
         match self {
             FrameSource::Kitti(d) => d.frames.len(),
+            FrameSource::Folder(d) => d.frames.len(),
             FrameSource::Synthetic { frames, .. } => *frames,
         }
     }
@@ -127,6 +169,7 @@ impl FrameSource {
     pub fn intrinsics(&self) -> Intrinsics {
         match self {
             FrameSource::Kitti(d) => d.calibration.intrinsics,
+            FrameSource::Folder(d) => d.rig.camera.k,
             FrameSource::Synthetic { world, .. } => world.intrinsics,
         }
     }
@@ -135,6 +178,7 @@ impl FrameSource {
     pub fn t_calib(&self) -> Pose {
         match self {
             FrameSource::Kitti(d) => d.calibration.t_cam_lidar,
+            FrameSource::Folder(d) => d.rig.t_cam_lidar,
             FrameSource::Synthetic { world, .. } => world.t_cam_lidar,
         }
     }
@@ -143,6 +187,7 @@ impl FrameSource {
     pub fn frame_name(&self, j: usize) -> String {
         match self {
             FrameSource::Kitti(d) => d.frames[j].stem.clone(),
+            FrameSource::Folder(d) => d.frames[j].stem.clone(),
             FrameSource::Synthetic { .. } => format!("synthetic-{j:04}"),
         }
     }
@@ -171,6 +216,15 @@ impl FrameSource {
                     stamp_s: f.stamp_s,
                 })
             }
+            FrameSource::Folder(d) => {
+                let (image, scan) = d.load(j)?;
+                Ok(Frame {
+                    source: self.frame_name(j),
+                    image,
+                    scan,
+                    stamp_s: d.frames[j].stamp_s,
+                })
+            }
             FrameSource::Synthetic { world, .. } => {
                 let f = world.frame(j);
                 Ok(Frame {
@@ -182,6 +236,13 @@ impl FrameSource {
             }
         }
     }
+}
+
+/// The azimuth (radians, LiDAR frame, from +x towards +y) of the camera's optical axis: where a
+/// spinning LiDAR faces the camera.
+pub fn camera_azimuth(t_cam_lidar: &Pose) -> f32 {
+    let axis = t_cam_lidar.rotation.inverse() * nalgebra::Vector3::z();
+    axis.y.atan2(axis.x) as f32
 }
 
 /// `--frames A..B` (B exclusive, empty B: to the end) as a range of frame indices of a source with `len`
