@@ -28,8 +28,16 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 )]
 struct Args {
     /// KITTI raw drive folder (the `*_sync` folder or one above it).
-    #[arg(long, conflicts_with = "synthetic")]
+    #[arg(long, conflicts_with_all = ["synthetic", "frames_dir"])]
     kitti_raw: Option<PathBuf>,
+    /// A folder of frames: NAME.{png,jpg} + NAME.{pcd,bin} paired by name, sorted by name, optional
+    /// timestamps.txt (else 10 Hz). Needs --rig.
+    #[arg(long, requires = "rig", conflicts_with = "synthetic")]
+    frames_dir: Option<PathBuf>,
+    /// The rig of --frames-dir: rig.json, an OpenCalib calib.txt, or a folder with OpenCalib's
+    /// *-intrinsic.json and *-extrinsic.json. Its T_cam_lidar is the truth before the drift.
+    #[arg(long, requires = "frames_dir")]
+    rig: Option<PathBuf>,
     /// Seed of the synthetic street world.
     #[arg(long)]
     synthetic: Option<u64>,
@@ -48,10 +56,10 @@ struct Args {
     /// Output folder for report.json, plots and overlays.
     #[arg(long)]
     out: PathBuf,
-    /// KITTI: frame range `A..B` (indices into the drive, B exclusive); synthetic: a frame count `N`.
+    /// KITTI or a frames folder: frame range `A..B` (indices, B exclusive); synthetic: a frame count `N`.
     #[arg(long)]
     frames: Option<String>,
-    /// Replay the range this many times back to back (KITTI).
+    /// Replay the range this many times back to back (a folder of one frame looped: a vehicle at rest).
     #[arg(long, default_value_t = 1)]
     loops: usize,
     /// Frames from which the summary counts errors (the paper skips the first 10).
@@ -99,11 +107,19 @@ fn main() {
 }
 
 fn run(args: Args) -> Result<()> {
-    if args.kitti_raw.is_some() == args.synthetic.is_some() {
-        bail!("give exactly one of --kitti-raw DRIVE_DIR or --synthetic SEED");
+    let sources = [
+        args.kitti_raw.is_some(),
+        args.synthetic.is_some(),
+        args.frames_dir.is_some(),
+    ];
+    if sources.iter().filter(|&&s| s).count() != 1 {
+        bail!(
+            "give exactly one of --kitti-raw DRIVE_DIR, --synthetic SEED or --rig RIG --frames-dir DIR"
+        );
     }
     let (source, range) = FrameSource::select(
         args.kitti_raw.as_deref(),
+        args.rig.as_deref().zip(args.frames_dir.as_deref()),
         args.synthetic.unwrap_or(1),
         args.frames.as_deref(),
     )?;
@@ -131,13 +147,14 @@ fn run(args: Args) -> Result<()> {
         std::fs::write(&p, drift.to_json()).with_context(|| format!("writing {}", p.display()))?;
     }
 
-    let k = source.intrinsics();
+    let camera = source.camera();
+    let k = camera.k;
     let t_calib = source.t_calib();
     let mut cfg = source.estimator_config();
     for kv in &args.set {
         apply_override(&mut cfg, kv)?;
     }
-    let mut est = Estimator::new(cfg, k, t_calib);
+    let mut est = Estimator::with_camera(cfg, &camera, t_calib);
     let overlay_frames = args
         .overlays
         .clone()
@@ -178,6 +195,12 @@ fn run(args: Args) -> Result<()> {
             frame.scan = keep_rings(&frame.scan, args.keep_rings);
         }
         apply_drift(&mut frame.scan, &t_calib, &d);
+        // One frame looped is a vehicle at rest: its time goes on (10 Hz). A longer range looped
+        // keeps its stamps, so each seam is a time jump back and the local map starts afresh
+        // instead of registering the end of the drive onto its start.
+        if range.len() == 1 {
+            frame.stamp_s += f as f64 * 0.1;
+        }
         let truth = d * t_calib;
         let t0 = Instant::now();
         let rep = est
@@ -233,7 +256,20 @@ fn run(args: Args) -> Result<()> {
         tracing::debug!(frame = f, local_map = ?rep.local_map, lidar = ?rep.lidar, "frame detail");
         if overlay_frames.contains(&f) {
             let path = args.out.join(format!("overlay_{f:04}.png"));
-            plot::overlay(&path, &frame.image, &est, &k, &t_calib, &rep.extrinsic)
+            // A distorted camera's lines and points are drawn on its undistorted view.
+            let view;
+            let base = if camera.model.is_distorted() {
+                view = calib_datasets::Image {
+                    width: k.width,
+                    height: k.height,
+                    format: calib_core::PixelFormat::Gray8,
+                    data: est.view_gray().to_vec(),
+                };
+                &view
+            } else {
+                &frame.image
+            };
+            plot::overlay(&path, base, &est, &k, &t_calib, &rep.extrinsic)
                 .with_context(|| format!("writing {}", path.display()))?;
         }
         records.push(FrameRecord {

@@ -13,7 +13,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Bumped on every change of a type below or of a service's meaning.
-pub const SCHEMA_VERSION: u32 = 2;
+pub const SCHEMA_VERSION: u32 = 3;
 
 /// The service attribute key that carries [`SCHEMA_VERSION`].
 pub const SCHEMA_ATTRIBUTE: &str = "calib.schema_version";
@@ -46,6 +46,12 @@ pub const POINTS_XYZI_F32: u32 = 1;
 
 /// `CameraInfo::distortion_model`: the image is rectified, no distortion left.
 pub const DISTORTION_NONE: u32 = 0;
+/// `CameraInfo::distortion_model`: OpenCV's model, `distortion` = `[k1, k2, p1, p2, k3, k4, k5, k6]`
+/// (zeros where a camera has fewer).
+pub const DISTORTION_OPENCV: u32 = 1;
+/// `CameraInfo::distortion_model`: OpenCV's fisheye (Kannala–Brandt) model, `distortion` =
+/// `[k1, k2, k3, k4, 0, 0, 0, 0]`.
+pub const DISTORTION_FISHEYE: u32 = 2;
 
 /// `Extrinsics::state` values.
 pub mod state {
@@ -119,7 +125,7 @@ pub struct CameraInfo {
     pub cy: f64,
     pub distortion_model: u32,
     pub reserved: u32,
-    pub distortion: [f64; 5],
+    pub distortion: [f64; 8],
 }
 
 /// Fixed-size, NUL-padded frame name.

@@ -97,6 +97,18 @@ pub fn rig_defaults(initial_extrinsic: Option<&Path>) -> EstimatorConfig {
     cfg
 }
 
+/// The estimator's defaults for a rig file (`--rig`): its `time_offset_s` when it has one, and the
+/// azimuth the LiDAR faces the camera at.
+pub fn rig_file_defaults(rig: &calib_datasets::Rig) -> EstimatorConfig {
+    let mut cfg = EstimatorConfig::default();
+    cfg.lidar.trigger_azimuth = calib_datasets::source::camera_azimuth(&rig.t_cam_lidar);
+    if let Some(t) = rig.time_offset_s {
+        cfg.lidar.image_delay_s = t;
+        cfg.lidar.image_delay_known = true;
+    }
+    cfg
+}
+
 pub fn parse_config(
     path: &Path,
     text: &str,

@@ -24,7 +24,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
-use calib_core::geometry::{Intrinsics, pose_from_row_major, pose_to_row_major};
+use calib_core::geometry::{pose_from_row_major, pose_to_row_major};
 use calib_core::{CalibrationState, Estimator, EstimatorConfig, ImageView, PixelFormat, Pose};
 use calib_core::{ImageStats, Prepared, ScanView, UpdateError};
 use calib_ipc::extrinsics::{ExtrinsicsPublisher, frame_name};
@@ -32,7 +32,10 @@ use calib_ipc::sensors::{CameraSample, FrameSubscribers, ScanSample, SensorListe
 use calib_ipc::services::Opener;
 use calib_ipc::{Prefix, now_ns, validate};
 use calib_msgs::{ALGORITHM_VERSION, CameraInfo, Extrinsics, PIXEL_GRAY8, SCHEMA_VERSION, state};
-use calib_sidecar::config::{DaemonConfig, read_config, read_initial_extrinsic, rig_defaults};
+use calib_sidecar::camera_info::camera_of;
+use calib_sidecar::config::{
+    DaemonConfig, read_config, read_initial_extrinsic, rig_defaults, rig_file_defaults,
+};
 use calib_sidecar::latency::{Counters, Latency, StageTimes};
 use calib_sidecar::pairing::{Inbox, Paired, Pairer, Stamped, Work};
 use calib_sidecar::shedding::Shedder;
@@ -58,8 +61,13 @@ struct Args {
     prefix: String,
     /// Initial extrinsic: a JSON file {"T_cam_lidar": [16 numbers, row-major]} or a KITTI drive folder.
     /// Used when there is no usable persisted state (or with --reset).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "rig")]
     initial_extrinsic: Option<PathBuf>,
+    /// A rig file (rig.json, an OpenCalib calib.txt or intrinsic/extrinsic folder): its T_cam_lidar is
+    /// the initial extrinsic, its time_offset_s the image's timing. The camera model itself comes
+    /// with the producer's camera info.
+    #[arg(long)]
+    rig: Option<PathBuf>,
     /// Persisted state (the last accepted extrinsic, written atomically on every accept, restored at
     /// start). Default: `$XDG_STATE_HOME/calib-sidecar/PREFIX.state`, else
     /// `~/.local/state/calib-sidecar/PREFIX.state`.
@@ -110,10 +118,11 @@ impl Stamped for Scan {
 /// Where the daemon starts from, and why.
 fn initial_extrinsic(args: &Args, state_path: &std::path::Path) -> Result<(Pose, u64)> {
     let fallback = || -> Result<Pose> {
-        match &args.initial_extrinsic {
-            Some(p) => Ok(read_initial_extrinsic(p)?),
-            None => bail!(
-                "no initial extrinsic: give --initial-extrinsic FILE (or a KITTI drive folder), or a valid --state file"
+        match (&args.initial_extrinsic, &args.rig) {
+            (Some(p), _) => Ok(read_initial_extrinsic(p)?),
+            (None, Some(r)) => Ok(calib_datasets::Rig::read(r)?.t_cam_lidar),
+            (None, None) => bail!(
+                "no initial extrinsic: give --initial-extrinsic FILE (or a KITTI drive folder), --rig RIG, or a valid --state file"
             ),
         }
     };
@@ -148,7 +157,10 @@ fn initial_extrinsic(args: &Args, state_path: &std::path::Path) -> Result<(Pose,
 
 fn run(args: Args) -> Result<()> {
     let prefix = Prefix::new(&args.prefix)?;
-    let rig = rig_defaults(args.initial_extrinsic.as_deref());
+    let rig = match &args.rig {
+        Some(r) => rig_file_defaults(&calib_datasets::Rig::read(r)?),
+        None => rig_defaults(args.initial_extrinsic.as_deref()),
+    };
     let (dcfg, ecfg) = match &args.config {
         Some(p) => read_config(p, rig)?,
         None => (DaemonConfig::default(), rig),
@@ -294,19 +306,39 @@ fn main_loop(
     let take_info = |info: &mut Option<CameraInfo>| {
         while let Ok(Some(s)) = sensors.info.receive() {
             let i = *s.payload();
-            if i.schema_version != SCHEMA_VERSION || i.width == 0 || i.height == 0 {
-                tracing::warn!(
-                    schema = i.schema_version,
-                    width = i.width,
-                    height = i.height,
-                    "camera info refused"
-                );
+            let bad = if i.schema_version != SCHEMA_VERSION {
+                Some(format!(
+                    "schema version {}, ours {SCHEMA_VERSION}",
+                    i.schema_version
+                ))
+            } else {
+                camera_of(&i).err()
+            };
+            if let Some(why) = bad {
+                tracing::warn!(why, "camera info refused");
                 bump(counters, |c| c.rejected += 1);
                 continue;
             }
             let changed = info.is_none_or(|o| {
-                (o.width, o.height, o.fx, o.fy, o.cx, o.cy)
-                    != (i.width, i.height, i.fx, i.fy, i.cx, i.cy)
+                (
+                    o.width,
+                    o.height,
+                    o.fx,
+                    o.fy,
+                    o.cx,
+                    o.cy,
+                    o.distortion_model,
+                    o.distortion,
+                ) != (
+                    i.width,
+                    i.height,
+                    i.fx,
+                    i.fy,
+                    i.cx,
+                    i.cy,
+                    i.distortion_model,
+                    i.distortion,
+                )
             });
             if changed {
                 tracing::info!(width = i.width, height = i.height, fx = i.fx, "camera info");
@@ -550,17 +582,6 @@ fn set_pose(msg: &mut Extrinsics, t: &Pose) {
     msg.translation = [m[3], m[7], m[11]];
 }
 
-fn intrinsics(i: &CameraInfo) -> Intrinsics {
-    Intrinsics {
-        fx: i.fx,
-        fy: i.fy,
-        cx: i.cx,
-        cy: i.cy,
-        width: i.width,
-        height: i.height,
-    }
-}
-
 /// Camera frames waiting for their scans: one, so that with the inbox's, the one being processed
 /// and the one being received the daemon stays within the 4 samples a camera subscriber may borrow
 /// (past that, frames are lost in transport). The newest is the one a scan pairs with anyway: a
@@ -751,12 +772,15 @@ fn worker_loop(
             Work::Info(i) => {
                 let current = est.as_ref().map_or(ctx.initial, |e| e.extrinsic());
                 let t0 = std::time::Instant::now();
-                let mut e = Estimator::new(ctx.ecfg.clone(), intrinsics(&i), ctx.initial);
+                // Checked when it was taken in.
+                let Ok(camera) = camera_of(&i) else { continue };
+                let mut e = Estimator::with_camera(ctx.ecfg.clone(), &camera, ctx.initial);
                 e.set_extrinsic(current);
                 tracing::info!(
                     ms = t0.elapsed().as_millis() as u64,
                     width = i.width,
                     height = i.height,
+                    distortion_model = i.distortion_model,
                     "estimator built"
                 );
                 ctx.estimator_ready.store(true, Ordering::Release);

@@ -1,4 +1,5 @@
-//! `kitti-replay`: the replay producer. Publishes a KITTI raw drive (or the synthetic street) through
+//! `kitti-replay`: the replay producer. Publishes a KITTI raw drive, a folder of frames with its rig,
+//! or the synthetic street through
 //! the producer shim as a camera and a LiDAR would, optionally with a simulated mount drift applied to
 //! the LiDAR points, and the true extrinsic of every scan on the ground-truth service (evaluation only).
 
@@ -13,7 +14,8 @@ use calib_datasets::{Drift, DriftTransform, FrameSource};
 use calib_ipc::producer::{GroundTruthPublisher, ProducerConfig, SensorProducer};
 use calib_ipc::services::Opener;
 use calib_ipc::{Prefix, now_ns};
-use calib_msgs::{CameraInfo, DISTORTION_NONE, PIXEL_GRAY8, PIXEL_RGB8};
+use calib_msgs::{PIXEL_GRAY8, PIXEL_RGB8};
+use calib_sidecar::camera_info::camera_info;
 use clap::Parser;
 
 #[derive(Parser, Debug)]
@@ -23,8 +25,15 @@ use clap::Parser;
 )]
 struct Args {
     /// KITTI raw drive folder (the `*_sync` folder or one above it).
-    #[arg(long, conflicts_with = "synthetic")]
+    #[arg(long, conflicts_with_all = ["synthetic", "frames_dir"])]
     kitti_raw: Option<PathBuf>,
+    /// A folder of frames (NAME.{png,jpg} + NAME.{pcd,bin}, sorted by name, optional timestamps.txt).
+    /// Needs --rig; the camera info carries the rig's camera model.
+    #[arg(long, requires = "rig", conflicts_with = "synthetic")]
+    frames_dir: Option<PathBuf>,
+    /// The rig of --frames-dir (rig.json, an OpenCalib calib.txt or intrinsic/extrinsic folder).
+    #[arg(long, requires = "frames_dir")]
+    rig: Option<PathBuf>,
     /// Seed of the synthetic street world (the default source, seed 1, when no --kitti-raw is given).
     #[arg(long)]
     synthetic: Option<u64>,
@@ -130,6 +139,7 @@ fn run(args: Args) -> Result<()> {
     }
     let (source, range) = FrameSource::select(
         args.kitti_raw.as_deref(),
+        args.rig.as_deref().zip(args.frames_dir.as_deref()),
         args.synthetic.unwrap_or(1),
         args.frames.as_deref(),
     )?;
@@ -149,16 +159,7 @@ fn run(args: Args) -> Result<()> {
         },
     )?;
     let truth = GroundTruthPublisher::new(&opener)?;
-    let info = CameraInfo {
-        width: k.width,
-        height: k.height,
-        fx: k.fx,
-        fy: k.fy,
-        cx: k.cx,
-        cy: k.cy,
-        distortion_model: DISTORTION_NONE,
-        ..Default::default()
-    };
+    let info = camera_info(&source.camera());
     producer.publish_camera_info(info)?;
 
     if args.wait_subscribers > 0.0 {
@@ -207,9 +208,10 @@ fn run(args: Args) -> Result<()> {
         let j = range.start + f % range.len();
         let d = drift.at(f as u64);
         let m = DriftTransform::new(&t_calib, &d);
-        // Rendering a synthetic frame takes a while: do it before the schedule point.
-        let synthetic = match &source {
-            FrameSource::Synthetic { .. } => Some(source.load(j)?),
+        // Rendering a synthetic frame (or decoding a folder's PCD) takes a while: do it before the
+        // schedule point.
+        let loaded = match &source {
+            FrameSource::Synthetic { .. } | FrameSource::Folder(_) => Some(source.load(j)?),
             FrameSource::Kitti(_) => None,
         };
         let stamp_s = source.stamp_s(j);
@@ -240,12 +242,12 @@ fn run(args: Args) -> Result<()> {
                     Duration::from_secs_f64(l.clamp(0.0, 0.09))
                 })
             }
-            (_, None, FrameSource::Synthetic { .. }) => Duration::ZERO,
+            (_, None, FrameSource::Synthetic { .. } | FrameSource::Folder(_)) => Duration::ZERO,
         };
         let image_due = wait_until.unwrap_or_else(Instant::now);
         let scan_seq = producer.next_scan_sequence();
         truth.publish(scan_seq, pose_to_row_major(&(d * t_calib)))?;
-        match (&source, synthetic) {
+        match (&source, loaded) {
             (FrameSource::Kitti(drive), _) => {
                 let files = &drive.frames[j];
                 let png = std::fs::read(&files.image)
@@ -280,8 +282,11 @@ fn run(args: Args) -> Result<()> {
                     })
                     .with_context(|| format!("{}", files.scan.display()))?;
             }
-            (FrameSource::Synthetic { .. }, frame) => {
-                let frame = frame.map_or_else(|| source.load(j), Ok)?;
+            (FrameSource::Synthetic { .. } | FrameSource::Folder(_), frame) => {
+                let mut frame = frame.map_or_else(|| source.load(j), Ok)?;
+                if args.keep_rings > 1 {
+                    frame.scan = calib_datasets::keep_rings(&frame.scan, args.keep_rings);
+                }
                 let fmt = match frame.image.format {
                     calib_core::PixelFormat::Gray8 => PIXEL_GRAY8,
                     calib_core::PixelFormat::Rgb8 => PIXEL_RGB8,
