@@ -205,3 +205,88 @@ pub fn write_synthetic_drive(dir: &Path, seed: u64, frames: usize) -> PathBuf {
     .expect("cam");
     drive
 }
+
+/// How [`write_frames_dir`] writes the scans.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum ScanFiles {
+    /// KITTI's `.bin` files as they are (scan order).
+    Bin,
+    /// Binary PCD (`x y z intensity`, float32) in KITTI's scan order.
+    Pcd,
+    /// Binary PCD with the points in a fixed random order: an unorganised cloud.
+    ShuffledPcd,
+}
+
+/// Frames `range` of a KITTI drive as a frames folder (`NNNNNNNNNN.png` + `.bin`/`.pcd`,
+/// `timestamps.txt`) with its `rig.json` (pinhole, KITTI's time offset). Returns the rig path.
+pub fn write_frames_dir(
+    drive: &Path,
+    out: &Path,
+    range: std::ops::Range<usize>,
+    scans: ScanFiles,
+) -> PathBuf {
+    let d = calib_datasets::RawDrive::open(drive).expect("KITTI drive");
+    std::fs::create_dir_all(out).expect("mkdir");
+    let mut stamps = String::new();
+    for j in range {
+        let f = &d.frames[j];
+        std::fs::copy(&f.image, out.join(format!("{}.png", f.stem))).expect("copy png");
+        let pts = calib_datasets::kitti::read_velodyne_bin(&f.scan).expect("bin");
+        match scans {
+            ScanFiles::Bin => {
+                std::fs::copy(&f.scan, out.join(format!("{}.bin", f.stem))).expect("copy bin");
+            }
+            ScanFiles::Pcd | ScanFiles::ShuffledPcd => {
+                let mut order: Vec<usize> = (0..pts.len()).collect();
+                if scans == ScanFiles::ShuffledPcd {
+                    let mut s = 0x9E37_79B9_7F4A_7C15u64 ^ j as u64;
+                    for i in (1..order.len()).rev() {
+                        s = s
+                            .wrapping_mul(6364136223846793005)
+                            .wrapping_add(1442695040888963407);
+                        order.swap(i, (s >> 33) as usize % (i + 1));
+                    }
+                }
+                let mut bytes = format!(
+                    "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity\n\
+                     SIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\nWIDTH {n}\nHEIGHT 1\n\
+                     VIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n",
+                    n = pts.len()
+                )
+                .into_bytes();
+                for &i in &order {
+                    for v in pts[i] {
+                        bytes.extend_from_slice(&v.to_le_bytes());
+                    }
+                }
+                std::fs::write(out.join(format!("{}.pcd", f.stem)), bytes).expect("pcd");
+            }
+        }
+        stamps += &format!("{:.9}\n", f.stamp_s);
+    }
+    std::fs::write(out.join("timestamps.txt"), stamps).expect("timestamps");
+    let k = d.calibration.intrinsics;
+    let t = calib_core::geometry::pose_to_row_major(&d.calibration.t_cam_lidar);
+    let rig = serde_json::json!({
+        "camera": {"model": "pinhole", "width": k.width, "height": k.height,
+                   "K": [k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0]},
+        "T_cam_lidar": t.to_vec(),
+        "time_offset_s": calib_datasets::KITTI_IMAGE_DELAY_S,
+    });
+    let path = out.join("rig.json");
+    std::fs::write(&path, rig.to_string()).expect("rig.json");
+    path
+}
+
+/// The shared OpenCalib sample (one frame of a distorted 1920×1200 camera and an unorganised ascii
+/// PCD). Panics when it is missing.
+pub fn opencalib_sample() -> PathBuf {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/data/other/opencalib_manual_calib_0");
+    assert!(
+        p.is_dir(),
+        "OpenCalib sample missing at {} — the shared data must sit beside the repository",
+        p.display()
+    );
+    p
+}

@@ -1,0 +1,208 @@
+//! Any rig, through `calib-eval` as a real process: a distorted camera with an unorganised PCD
+//! (OpenCalib's sample, one frame looped: a vehicle at rest), and KITTI frames as a folder of frames
+//! with a rig.json, in scan order and shuffled, against the KITTI reader on the same frames.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use calib_system_tests::{ScanFiles, built, kitti_drive, opencalib_sample, write_frames_dir};
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("calib-rig-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("scratch dir");
+    d
+}
+
+fn eval(args: &[&str]) -> serde_json::Value {
+    let out = args
+        .iter()
+        .position(|a| *a == "--out")
+        .map(|i| PathBuf::from(args[i + 1]))
+        .expect("--out");
+    let o = Command::new(built("calib-eval", "bin", "calib-eval"))
+        .args(args)
+        .output()
+        .expect("calib-eval runs");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    serde_json::from_slice(&std::fs::read(out.join("report.json")).expect("report.json"))
+        .expect("valid JSON")
+}
+
+fn frames(report: &serde_json::Value) -> &Vec<serde_json::Value> {
+    report["frames"].as_array().expect("frames")
+}
+
+/// The largest per-axis rotation error (degrees) of a report frame.
+fn rot_err(f: &serde_json::Value) -> f64 {
+    f["rot_err_deg"]
+        .as_array()
+        .expect("rot_err_deg")
+        .iter()
+        .map(|v| v.as_f64().expect("number").abs())
+        .fold(0.0, f64::max)
+}
+
+/// A rotation about a camera axis as a DRIFT.json `D` (row-major 4×4).
+fn rotation(axis: usize, deg: f64) -> nalgebra::Matrix4<f64> {
+    let mut v = nalgebra::Vector3::zeros();
+    v[axis] = deg.to_radians();
+    nalgebra::Rotation3::new(v).to_homogeneous()
+}
+
+fn write_drift(path: &Path, events: &[(u64, nalgebra::Matrix4<f64>)]) {
+    let events: Vec<_> = events
+        .iter()
+        .map(|(f, d)| {
+            let m: Vec<f64> = (0..4)
+                .flat_map(|r| (0..4).map(move |c| d[(r, c)]))
+                .collect();
+            serde_json::json!({"frame": f, "D": m})
+        })
+        .collect();
+    std::fs::write(path, serde_json::json!({ "events": events }).to_string()).expect("drift");
+}
+
+/// OpenCalib's frame looped 40 times, a vehicle at rest: with nothing drifting nothing moves; each
+/// 0.5° mount step is corrected on its own frame by the odometry (measured: within 0.06°, 0.18°
+/// and 0.24° after the three steps: the line points, and so NDT's jump, change with the beams the
+/// rotated cloud is read into).
+#[test]
+fn a_distorted_camera_and_an_unorganised_cloud_at_rest() {
+    let sample = opencalib_sample();
+    let s = sample.to_str().expect("utf-8");
+    let dir = scratch("opencalib");
+    let still = dir.join("still");
+    let report = eval(&[
+        "--rig",
+        s,
+        "--frames-dir",
+        s,
+        "--loops",
+        "30",
+        "--out",
+        still.to_str().expect("utf-8"),
+    ]);
+    for f in frames(&report) {
+        // Exactly the calibration, but for the round trip of a row-major matrix.
+        assert!(
+            rot_err(f) < 1e-9,
+            "frame {}: moved with nothing drifting",
+            f["frame"]
+        );
+        assert_eq!(f["miscalibrated"], false, "frame {}", f["frame"]);
+        // The cloud's beams were found: line points of both kinds.
+        assert!(
+            f["points_h"].as_u64() > Some(20) && f["points_v"].as_u64() > Some(100),
+            "{f}"
+        );
+    }
+    let drift = dir.join("steps.json");
+    write_drift(
+        &drift,
+        &[
+            (10, rotation(0, 0.5)),
+            (20, rotation(1, -0.5) * rotation(0, 0.5)),
+            (30, rotation(2, 0.5) * rotation(1, -0.5) * rotation(0, 0.5)),
+        ],
+    );
+    let steps = dir.join("steps");
+    let report = eval(&[
+        "--rig",
+        s,
+        "--frames-dir",
+        s,
+        "--loops",
+        "40",
+        "--drift",
+        drift.to_str().expect("utf-8"),
+        "--out",
+        steps.to_str().expect("utf-8"),
+    ]);
+    let fr = frames(&report);
+    for step in [10, 20, 30] {
+        let f = &fr[step];
+        assert_eq!(f["update"], "odometry-jump", "frame {step}: {f}");
+        assert_eq!(f["miscalibrated"], true, "frame {step}");
+        assert!(
+            rot_err(f) < 0.3,
+            "frame {step}: {} deg after the step",
+            rot_err(f)
+        );
+    }
+    let worst = fr.iter().map(rot_err).fold(0.0, f64::max);
+    assert!(worst < 0.3, "worst {worst} deg");
+}
+
+/// The summary's mean per-axis rotation error (degrees) of a report.
+fn mean_err(r: &serde_json::Value) -> f64 {
+    r["summary"]["rot_mean_deg"].as_f64().expect("summary")
+}
+
+/// KITTI frames 0–35 as a folder of frames with a rig.json, under the paper's drift: with the scans
+/// as `.bin` or as PCD in scan order the estimates are the KITTI reader's; shuffled (an unorganised
+/// cloud whose beams are found from elevation) they stay close.
+#[test]
+fn kitti_frames_as_a_folder_in_scan_order_and_shuffled() {
+    let drive = kitti_drive();
+    let d = drive.to_str().expect("utf-8");
+    let dir = scratch("kitti-folder");
+    let kitti_out = dir.join("kitti");
+    let base = eval(&[
+        "--kitti-raw",
+        d,
+        "--paper-drift",
+        "1",
+        "--out",
+        kitti_out.to_str().expect("utf-8"),
+    ]);
+    for (name, scans) in [
+        ("bin", ScanFiles::Bin),
+        ("pcd", ScanFiles::Pcd),
+        ("shuffled", ScanFiles::ShuffledPcd),
+    ] {
+        let folder = dir.join(format!("frames-{name}"));
+        let rig = write_frames_dir(&drive, &folder, 0..36, scans);
+        let out = dir.join(name);
+        let r = eval(&[
+            "--rig",
+            rig.to_str().expect("utf-8"),
+            "--frames-dir",
+            folder.to_str().expect("utf-8"),
+            "--paper-drift",
+            "1",
+            "--out",
+            out.to_str().expect("utf-8"),
+        ]);
+        let diff = frames(&base)
+            .iter()
+            .zip(frames(&r))
+            .map(|(a, b)| (rot_err(a) - rot_err(b)).abs())
+            .fold(0.0, f64::max);
+        eprintln!(
+            "{name}: mean {:.3} deg (KITTI reader {:.3}), largest per-frame difference {diff:.3} deg",
+            mean_err(&r),
+            mean_err(&base)
+        );
+        // Measured: 0.000 in scan order (the rig's de-skew faces the camera's axis, 0.5° from
+        // KITTI's forward trigger); shuffled 0.006, means 0.117 against 0.120.
+        let bound = if scans == ScanFiles::ShuffledPcd {
+            0.05
+        } else {
+            0.005
+        };
+        assert!(
+            diff < bound,
+            "{name}: {diff} deg from the KITTI reader's run"
+        );
+        let mean_bound = if scans == ScanFiles::ShuffledPcd {
+            0.05
+        } else {
+            0.005
+        };
+        assert!(
+            (mean_err(&r) - mean_err(&base)).abs() < mean_bound,
+            "{name}"
+        );
+    }
+}
