@@ -369,3 +369,84 @@ fn a_json_initial_extrinsic_with_nothing_drifting_stays_calibrated() {
         );
     }
 }
+
+/// A rig folder through the sidecar: OpenCalib's distorted 1920×1200 camera (the camera info
+/// carries its model) and unorganised PCD, looped as a vehicle at rest, the daemon started from the
+/// rig file. Nothing moves until a 0.5° mount step, which the daemon takes on its frame.
+#[test]
+fn a_distorted_rig_folder_through_the_sidecar() {
+    let _serial = serial();
+    let sample = calib_system_tests::opencalib_sample();
+    let s = sample.to_str().expect("utf-8 path");
+    let scene = Scene::new("rig");
+    let rig = calib_datasets::Rig::read(&sample).expect("OpenCalib rig");
+    let step = nalgebra::Rotation3::new(nalgebra::Vector3::new(0.5f64.to_radians(), 0.0, 0.0))
+        .to_homogeneous();
+    let d: Vec<f64> = (0..4)
+        .flat_map(|r| (0..4).map(move |c| step[(r, c)]))
+        .collect();
+    let drift = scene.path("drift.json");
+    std::fs::write(
+        &drift,
+        serde_json::json!({"events": [{"frame": 10, "D": d}]}).to_string(),
+    )
+    .expect("drift file");
+    let state = scene.path("daemon.state");
+    let mut daemon = scene.spawn(
+        "calibrator-daemon",
+        "daemon.log",
+        &[
+            "--rig",
+            s,
+            "--reset",
+            "--state",
+            state.to_str().expect("utf-8 path"),
+        ],
+    );
+    let total = 20;
+    let (mut listener, jsonl) =
+        scene.listener("extrinsics", &["--until-frame", &(total - 1).to_string()]);
+    let mut replay = scene.spawn(
+        "kitti-replay",
+        "replay.log",
+        &[
+            "--rig",
+            s,
+            "--frames-dir",
+            s,
+            "--loops",
+            "20",
+            "--rate",
+            "4",
+            "--drift",
+            drift.to_str().expect("utf-8 path"),
+        ],
+    );
+    replay.succeeds(Duration::from_secs(120));
+    listener.succeeds(Duration::from_secs(60));
+    daemon.interrupt();
+    assert!(
+        daemon.log_text().contains("distortion_model=1"),
+        "the daemon built no estimator for the OpenCV model:\n{}",
+        daemon.log_text()
+    );
+    let lines = json_lines(&jsonl);
+    let calib = calib_core::geometry::pose_to_row_major(&rig.t_cam_lidar);
+    let moved = calib_core::geometry::pose_to_row_major(
+        &(calib_core::geometry::pose_from_matrix(&step).expect("rigid") * rig.t_cam_lidar),
+    );
+    let mut after = 0;
+    for l in &lines {
+        // The first message (no frame yet) is the rig's extrinsic.
+        let frame = l["frame"].as_u64().unwrap_or(0);
+        let truth = if frame >= 10 { &moved } else { &calib };
+        let (deg, m) = difference(&matrix(l), truth);
+        assert!(
+            deg < 0.3 && m < 0.02,
+            "frame {frame}: {deg:.3}° / {:.1} cm off",
+            m * 100.0
+        );
+        after += usize::from(frame >= 10);
+    }
+    assert!(after > 0, "no message after the step: {lines:?}");
+}

@@ -214,7 +214,12 @@ fn run(args: Args) -> Result<()> {
             FrameSource::Synthetic { .. } | FrameSource::Folder(_) => Some(source.load(j)?),
             FrameSource::Kitti(_) => None,
         };
-        let stamp_s = source.stamp_s(j);
+        // One frame looped is a vehicle at rest: its time goes on (10 Hz), as in calib-eval.
+        let stamp_s = if range.len() == 1 {
+            source.stamp_s(j) + f as f64 * 0.1
+        } else {
+            source.stamp_s(j)
+        };
         // The schedule is absolute, so it does not drift; recorded stamps restart each loop.
         let due = stamp_s;
         let wait_until = match rate {
