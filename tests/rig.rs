@@ -64,9 +64,7 @@ fn write_drift(path: &Path, events: &[(u64, nalgebra::Matrix4<f64>)]) {
 }
 
 /// OpenCalib's frame looped 40 times, a vehicle at rest: with nothing drifting nothing moves; each
-/// 0.5° mount step is corrected on its own frame by the odometry (measured: within 0.06°, 0.18°
-/// and 0.24° after the three steps: the line points, and so NDT's jump, change with the beams the
-/// rotated cloud is read into).
+/// 0.5° mount step is corrected on its own frame by the odometry (measured: within 0.065°).
 #[test]
 fn a_distorted_camera_and_an_unorganised_cloud_at_rest() {
     let sample = opencalib_sample();
@@ -125,13 +123,13 @@ fn a_distorted_camera_and_an_unorganised_cloud_at_rest() {
         assert_eq!(f["update"], "odometry-jump", "frame {step}: {f}");
         assert_eq!(f["miscalibrated"], true, "frame {step}");
         assert!(
-            rot_err(f) < 0.3,
+            rot_err(f) < 0.15,
             "frame {step}: {} deg after the step",
             rot_err(f)
         );
     }
     let worst = fr.iter().map(rot_err).fold(0.0, f64::max);
-    assert!(worst < 0.3, "worst {worst} deg");
+    assert!(worst < 0.15, "worst {worst} deg");
 }
 
 /// The summary's mean per-axis rotation error (degrees) of a report.
@@ -185,24 +183,15 @@ fn kitti_frames_as_a_folder_in_scan_order_and_shuffled() {
             mean_err(&base)
         );
         // Measured: 0.000 in scan order (the rig's de-skew faces the camera's axis, 0.5° from
-        // KITTI's forward trigger); shuffled 0.006, means 0.117 against 0.120.
-        let bound = if scans == ScanFiles::ShuffledPcd {
-            0.05
+        // KITTI's forward trigger). Shuffled, the frames differ (the first correction comes on
+        // another frame) and the means were 0.093 against 0.077.
+        if scans == ScanFiles::ShuffledPcd {
+            assert!((mean_err(&r) - mean_err(&base)).abs() < 0.05, "{name}");
         } else {
-            0.005
-        };
-        assert!(
-            diff < bound,
-            "{name}: {diff} deg from the KITTI reader's run"
-        );
-        let mean_bound = if scans == ScanFiles::ShuffledPcd {
-            0.05
-        } else {
-            0.005
-        };
-        assert!(
-            (mean_err(&r) - mean_err(&base)).abs() < mean_bound,
-            "{name}"
-        );
+            assert!(
+                diff < 0.005,
+                "{name}: {diff} deg from the KITTI reader's run"
+            );
+        }
     }
 }

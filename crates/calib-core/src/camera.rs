@@ -2,10 +2,14 @@
 //! pipeline works in.
 //!
 //! LSD finds straight lines, and lines are straight only where the lens keeps them so. So a distorted
-//! image is first resampled into a pinhole view with the same `K` (one map computed in
-//! [`Undistortion::new`], a bilinear lookup per pixel after that); everything downstream (line
-//! detection, distance transforms, the projection of LiDAR points in the search) is the pinhole model
-//! of that view. Distorting every projected LiDAR point instead would cost a rational polynomial per
+//! image is first resampled into a pinhole view (one map computed in [`Undistortion::new`], a
+//! bilinear lookup per pixel after that); everything downstream (line detection, distance
+//! transforms, the projection of LiDAR points in the search) is the pinhole model of that view.
+//!
+//! The view has at most [`REFERENCE_FOCAL_PX`]: the image stage's settings are in pixels (the score
+//! maps' fall-off, the contrast radii, the shortest segment), measured on KITTI's camera, so a view
+//! at that angular resolution keeps their meaning in degrees. A 1920×1200 camera with a 2110 px focal
+//! length is seen at a third of its size: a ninth of the pixels to process and to keep. Distorting every projected LiDAR point instead would cost a rational polynomial per
 //! point per candidate pose (728 candidates over tens of thousands of points per frame), and LSD
 //! would still see curved lines.
 
@@ -100,6 +104,10 @@ impl CameraModel {
     }
 }
 
+/// The largest focal length (pixels) of the view the pipeline works in: KITTI's `P_rect_02`
+/// (721.5 px, 0.079° per pixel), where every pixel setting of the image stage was measured.
+pub const REFERENCE_FOCAL_PX: f64 = 721.5;
+
 /// A camera: its pinhole intrinsics (of the raw image: `K` applies after the distortion) and its lens
 /// model.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -116,6 +124,31 @@ impl Camera {
         }
     }
 
+    /// The pinhole view the pipeline works in: this camera's `K` scaled so that its larger focal
+    /// length is at most [`REFERENCE_FOCAL_PX`], the image scaled alike (pixel centres at integer
+    /// coordinates: `c' = (c + ½)·s − ½`). Not below a scale of 0.8: the resampling's blur then
+    /// costs more than the pixels saved (and KITTI's own 721.54 px stay as they are).
+    pub fn view(&self) -> Intrinsics {
+        let k = self.k;
+        let s = REFERENCE_FOCAL_PX / k.fx.max(k.fy);
+        if s >= 0.8 {
+            return k;
+        }
+        Intrinsics {
+            fx: k.fx * s,
+            fy: k.fy * s,
+            cx: (k.cx + 0.5) * s - 0.5,
+            cy: (k.cy + 0.5) * s - 0.5,
+            width: ((k.width as f64 * s).round() as u32).max(1),
+            height: ((k.height as f64 * s).round() as u32).max(1),
+        }
+    }
+
+    /// Whether the image needs resampling into [`Camera::view`]: distorted, or finer than it.
+    pub fn needs_view(&self) -> bool {
+        self.model.is_distorted() || self.view() != self.k
+    }
+
     /// The pixel of a point in the camera frame, `None` behind the camera.
     pub fn project(&self, p: [f64; 3]) -> Option<(f64, f64)> {
         if p[2] <= 1e-9 {
@@ -126,8 +159,8 @@ impl Camera {
     }
 }
 
-/// Where each pixel of the undistorted pinhole view reads the raw image: bilinear taps, computed once
-/// for the camera. Pixels whose source lies outside the raw image (or past the lens model's fold) are
+/// Where each pixel of the pinhole view ([`Camera::view`]) reads the raw image: bilinear taps,
+/// computed once for the camera. Pixels whose source lies outside the raw image (or past the lens model's fold) are
 /// invalid: they are black in the view, and a segment along their edge is not a line of the scene.
 pub struct Undistortion {
     width: usize,
@@ -146,29 +179,31 @@ pub struct Undistortion {
 const EDGE_PX: usize = 3;
 
 impl Undistortion {
-    /// The map of `camera` into a pinhole view of the same size and `K`.
+    /// The map of `camera` into its pinhole view ([`Camera::view`]).
     pub fn new(camera: &Camera) -> Self {
         let k = camera.k;
-        let (w, h) = (k.width as usize, k.height as usize);
+        let view = camera.view();
+        let (sw, sh) = (k.width as usize, k.height as usize);
+        let (w, h) = (view.width as usize, view.height as usize);
         let r_max = camera.model.monotonic_radius();
         let mut tap = vec![u32::MAX; w * h];
         let mut frac = vec![[0u8; 2]; w * h];
         for v in 0..h {
             for u in 0..w {
-                let x = (u as f64 - k.cx) / k.fx;
-                let y = (v as f64 - k.cy) / k.fy;
+                let x = (u as f64 - view.cx) / view.fx;
+                let y = (v as f64 - view.cy) / view.fy;
                 if x * x + y * y > r_max * r_max {
                     continue;
                 }
                 let (xd, yd) = camera.model.distort(x, y);
                 let (su, sv) = (k.fx * xd + k.cx, k.fy * yd + k.cy);
                 // Both bilinear taps inside the raw image.
-                if !(su >= 0.0 && sv >= 0.0 && su < (w - 1) as f64 && sv < (h - 1) as f64) {
+                if !(su >= 0.0 && sv >= 0.0 && su < (sw - 1) as f64 && sv < (sh - 1) as f64) {
                     continue;
                 }
                 let (iu, iv) = (su.floor(), sv.floor());
                 let i = v * w + u;
-                tap[i] = (iv as usize * w + iu as usize) as u32;
+                tap[i] = (iv as usize * sw + iu as usize) as u32;
                 frac[i] = [
                     ((su - iu) * 256.0).min(255.0) as u8,
                     ((sv - iv) * 256.0).min(255.0) as u8,
@@ -179,14 +214,16 @@ impl Undistortion {
         Undistortion {
             width: w,
             height: h,
-            src_width: w,
+            src_width: sw,
             tap,
             frac,
             near_invalid,
         }
     }
 
-    /// The raw grayscale `src` (the camera's size) resampled into `out` (the view's size).
+    /// The raw grayscale `src` (the camera's size) resampled into `out` (the view's size). Bilinear:
+    /// at a third of the size this aliases fine texture, which LSD's own Gaussian pre-filter (at
+    /// its 0.8 scale) mostly removes.
     pub fn remap(&self, src: &[u8], out: &mut [u8]) {
         use rayon::prelude::*;
         let sw = self.src_width;
@@ -292,6 +329,38 @@ mod tests {
                 "{model:?}: {pu} {pv}"
             );
         }
+    }
+
+    #[test]
+    fn the_view_keeps_the_reference_angular_resolution() {
+        let kitti = Camera::pinhole(Intrinsics {
+            fx: 721.5377,
+            fy: 721.5377,
+            cx: 609.6,
+            cy: 172.9,
+            width: 1242,
+            height: 375,
+        });
+        assert_eq!(kitti.view(), kitti.k);
+        assert!(!kitti.needs_view());
+        let big = Camera::pinhole(Intrinsics {
+            fx: 2164.5,
+            fy: 2100.0,
+            cx: 959.5,
+            cy: 599.5,
+            width: 1920,
+            height: 1200,
+        });
+        let v = big.view();
+        assert!((v.fx - 721.5).abs() < 1e-9 && (v.width, v.height) == (640, 400));
+        // The image centre stays the centre.
+        assert!((v.cx - 319.5).abs() < 1e-9 && (v.cy - 199.5).abs() < 1e-9);
+        assert!(big.needs_view());
+        // A point projects to the same place in both, scaled.
+        let p = [0.4, -0.1, 3.0];
+        let (u, _) = big.project(p).unwrap();
+        let (vu, _) = Camera::pinhole(v).project(p).unwrap();
+        assert!(((vu + 0.5) - (u + 0.5) / 3.0).abs() < 1e-9);
     }
 
     #[test]

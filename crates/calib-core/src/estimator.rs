@@ -687,10 +687,11 @@ impl Estimator {
         Self::with_camera(cfg, &Camera::pinhole(k), initial)
     }
 
-    /// The estimator of any camera: a distorted one's images are resampled into the pinhole view of
-    /// the same `K` first, and the search projects through that `K` (see [`crate::camera`]).
+    /// The estimator of any camera: images are taken at the camera's size, resampled into its
+    /// pinhole view where it is distorted or finer than that ([`Camera::view`]), and the search
+    /// projects through the view's `K` (see [`crate::camera`]).
     pub fn with_camera(cfg: EstimatorConfig, camera: &Camera, initial: Pose) -> Self {
-        let k = camera.k;
+        let k = camera.view();
         let (w, h) = (k.width as usize, k.height as usize);
         // Wide maps for the frames the score window may hold and the spare only: the refinement's
         // older frames are scored on the thin maps alone (see `pass_coarse_maps`).
@@ -742,6 +743,7 @@ impl Estimator {
         &self.cfg
     }
 
+    /// The intrinsics the search projects through: the camera's pinhole view ([`Camera::view`]).
     pub fn intrinsics(&self) -> &Intrinsics {
         &self.k
     }
@@ -809,8 +811,8 @@ impl Estimator {
     }
 
     /// The kept image segments of the last image.
-    /// The grayscale the last image's lines were found in (for a distorted camera, its undistorted
-    /// view), `width × height` of the intrinsics.
+    /// The grayscale the last image's lines were found in (the camera's pinhole view),
+    /// `width × height` of [`Estimator::intrinsics`].
     pub fn view_gray(&self) -> &[u8] {
         self.image.gray()
     }

@@ -329,8 +329,11 @@ pub struct ImageFeatures {
     lsd_offset: f64,
     /// What [`ImageFeatures::detect`] left for [`ImageFeatures::render`]: segments found, first row.
     detected: Option<(usize, usize)>,
-    /// A distorted camera's map into the pinhole view, and its raw grayscale.
+    /// A camera's map into the pinhole view and its raw grayscale, when the two differ (a
+    /// distorted camera, or one finer than the view; see [`crate::camera`]).
     undistort: Option<(Undistortion, Vec<u8>)>,
+    /// The size of the images taken in: the camera's.
+    raw_size: (usize, usize),
 }
 
 /// Scratch of one class: the 1-D transform's envelope, and the box means' row sums and
@@ -416,17 +419,21 @@ impl ImageFeatures {
             lsd_offset: lsd_subsample_offset(cfg_scale),
             detected: None,
             undistort: None,
+            raw_size: (w, h),
         }
     }
 
-    /// The stage for a camera with lens distortion: each image is resampled into the pinhole view of
-    /// the same size and `K` first (see [`crate::camera`]), and segments along the view's edge
-    /// without pixels are dropped.
+    /// The stage of any camera: images are taken at the camera's size and, where the camera is
+    /// distorted or finer than [`Camera::view`], resampled into that view first (see
+    /// [`crate::camera`]); segments along the view's edge without pixels are dropped. Everything
+    /// after works at the view's size.
     pub fn with_camera(camera: &Camera, cfg: ImageConfig) -> Self {
-        let mut s = Self::new(camera.k.width, camera.k.height, cfg);
-        if camera.model.is_distorted() {
-            let n = s.width * s.height;
-            s.undistort = Some((Undistortion::new(camera), vec![0; n]));
+        let view = camera.view();
+        let mut s = Self::new(view.width, view.height, cfg);
+        if camera.needs_view() {
+            let raw = (camera.k.width as usize, camera.k.height as usize);
+            s.undistort = Some((Undistortion::new(camera), vec![0; raw.0 * raw.1]));
+            s.raw_size = raw;
         }
         s
     }
@@ -452,18 +459,19 @@ impl ImageFeatures {
 
     /// Check that an image has the size and layout this stage was built for.
     pub fn check(&self, image: &ImageView<'_>) -> Result<(), ImageError> {
-        if image.width as usize != self.width || image.height as usize != self.height {
+        let (w, h) = self.raw_size;
+        if image.width as usize != w || image.height as usize != h {
             return Err(ImageError::SizeMismatch {
-                expected: (self.width as u32, self.height as u32),
+                expected: (w as u32, h as u32),
                 got: (image.width, image.height),
             });
         }
         let bpp = image.format.bytes_per_pixel();
-        let row_bytes = self.width * bpp;
-        let needed = if self.height == 0 {
+        let row_bytes = w * bpp;
+        let needed = if h == 0 {
             0
         } else {
-            (self.height - 1) * image.stride + row_bytes
+            (h - 1) * image.stride + row_bytes
         };
         if image.stride < row_bytes || image.data.len() < needed {
             return Err(ImageError::BadLayout {
@@ -611,7 +619,7 @@ impl ImageFeatures {
         match &mut self.undistort {
             None => fill_gray(image, self.width, self.height, &mut self.gray),
             Some((map, raw)) => {
-                fill_gray(image, self.width, self.height, raw);
+                fill_gray(image, self.raw_size.0, self.raw_size.1, raw);
                 map.remap(raw, &mut self.gray);
             }
         }

@@ -256,20 +256,21 @@ fn run(args: Args) -> Result<()> {
         tracing::debug!(frame = f, local_map = ?rep.local_map, lidar = ?rep.lidar, "frame detail");
         if overlay_frames.contains(&f) {
             let path = args.out.join(format!("overlay_{f:04}.png"));
-            // A distorted camera's lines and points are drawn on its undistorted view.
+            // Lines and points are drawn on the view the estimator saw, when it is not the image.
             let view;
-            let base = if camera.model.is_distorted() {
+            let (base, view_k) = if camera.needs_view() {
+                let vk = *est.intrinsics();
                 view = calib_datasets::Image {
-                    width: k.width,
-                    height: k.height,
+                    width: vk.width,
+                    height: vk.height,
                     format: calib_core::PixelFormat::Gray8,
                     data: est.view_gray().to_vec(),
                 };
-                &view
+                (&view, vk)
             } else {
-                &frame.image
+                (&frame.image, k)
             };
-            plot::overlay(&path, base, &est, &k, &t_calib, &rep.extrinsic)
+            plot::overlay(&path, base, &est, &view_k, &t_calib, &rep.extrinsic)
                 .with_context(|| format!("writing {}", path.display()))?;
         }
         records.push(FrameRecord {
