@@ -462,3 +462,95 @@ fn bad_input_is_refused_with_the_file_named() {
         &["--drift", drift.to_str().expect("utf-8")],
     );
 }
+
+/// A folder of frames with its rig, broken one way at a time: both offline tools refuse it, naming
+/// the file (and the field, line or frame) at fault.
+#[test]
+fn a_bad_rig_or_frames_folder_is_refused_with_the_file_named() {
+    let cases: [(&str, &str, &str, &str); 6] = [
+        (
+            "rig-k",
+            "rig.json",
+            r#"{"camera": {"width": 64, "height": 48, "K": [50, 0, 32]}, "T_cam_lidar": T}"#,
+            "camera.K",
+        ),
+        (
+            "rig-model",
+            "rig.json",
+            r#"{"camera": {"model": "kb", "width": 64, "height": 48, "K": [50,0,32,0,50,24,0,0,1]}, "T_cam_lidar": T}"#,
+            "camera.model",
+        ),
+        (
+            "rig-size",
+            "rig.json",
+            r#"{"camera": {"width": 640, "height": 48, "K": [50,0,32,0,50,24,0,0,1]}, "T_cam_lidar": T}"#,
+            "0000.png",
+        ),
+        (
+            "pcd",
+            "0000.pcd",
+            "VERSION 0.7\nFIELDS a\nSIZE 4\nTYPE F\nCOUNT 1\nWIDTH 1\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 1\nDATA ascii\n1\n",
+            "0000.pcd",
+        ),
+        ("unpaired", "0001.png", "", "0001.png"),
+        ("stamps", "timestamps.txt", "0.0\nzero\n", "timestamps.txt"),
+    ];
+    let t = "[1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1]";
+    for (name, file, text, culprit) in cases {
+        let dir = scratch(name);
+        let frames = dir.join("frames");
+        std::fs::create_dir_all(&frames).expect("mkdir");
+        image::GrayImage::new(64, 48)
+            .save(frames.join("0000.png"))
+            .expect("png");
+        let cloud: Vec<u8> = (0..16 * 100).map(|i| (i % 7) as u8).collect();
+        std::fs::write(frames.join("0000.bin"), &cloud).expect("bin");
+        std::fs::write(frames.join("timestamps.txt"), "0.0\n").expect("stamps");
+        let good = format!(
+            r#"{{"camera": {{"width": 64, "height": 48, "K": [50,0,32,0,50,24,0,0,1]}}, "T_cam_lidar": {t}}}"#
+        );
+        std::fs::write(frames.join("rig.json"), good).expect("rig");
+        let target = frames.join(file);
+        if file == "0001.png" {
+            image::GrayImage::new(64, 48).save(&target).expect("png");
+        } else {
+            std::fs::write(&target, text.replace(": T}", &format!(": {t}}}"))).expect("write");
+        }
+        if file == "timestamps.txt" {
+            // One frame more, so that the two lines are the right count.
+            image::GrayImage::new(64, 48)
+                .save(frames.join("0001.png"))
+                .expect("png");
+            std::fs::write(frames.join("0001.bin"), &cloud).expect("bin");
+        }
+        let rig = frames.join("rig.json");
+        let (rig_s, frames_s) = (
+            rig.to_str().expect("utf-8"),
+            frames.to_str().expect("utf-8"),
+        );
+        let out = dir.join("out");
+        let prefix = format!("rig{}{name}", std::process::id()).replace('-', "");
+        let replay = Command::new(built("calib-sidecar", "bin", "kitti-replay"))
+            .args(["--rig", rig_s, "--frames-dir", frames_s, "--rate", "max"])
+            .args(["--wait-subscribers", "0", "--prefix", &prefix])
+            .output()
+            .expect("kitti-replay runs");
+        let eval_o = eval(&[
+            "--rig",
+            rig_s,
+            "--frames-dir",
+            frames_s,
+            "--out",
+            out.to_str().expect("utf-8"),
+        ]);
+        for (tool, o) in [("calib-eval", eval_o), ("kitti-replay", replay)] {
+            let err = String::from_utf8_lossy(&o.stderr);
+            assert!(!o.status.success(), "{tool} {name}: accepted bad input");
+            assert!(
+                err.contains(culprit),
+                "{tool} {name}: does not name {culprit}: {err}"
+            );
+            assert!(!err.contains("panicked"), "{tool} {name}: panicked: {err}");
+        }
+    }
+}

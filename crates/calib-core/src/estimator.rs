@@ -930,10 +930,17 @@ impl Estimator {
         } = prepared;
         self.kept_recent <<= 1;
         self.shifted_recent <<= 1;
-        let travel_m = match local_map {
+        let step_m = match local_map {
             LocalMapStatus::Registered { step_m, .. } => step_m,
             LocalMapStatus::Reset(_) => 0.0,
         };
+        // A frame at rest adds no evidence the last did not (OpenCalib's frame looped: the window
+        // path took the scene's bias, the translation profile moved 3 cm after 29 copies).
+        let fresh = crate::persistence::new_view(
+            step_m,
+            image.line_overlap,
+            self.cfg.window * self.cfg.persist_windows,
+        );
         let odometry_jump = match local_map {
             LocalMapStatus::Registered { jump, .. } => jump,
             LocalMapStatus::Reset(_) => {
@@ -1317,7 +1324,7 @@ impl Estimator {
             let moved = (!self.cfg.lidar.image_delay_known
                 && d.norm() > self.cfg.translation_step_m)
                 .then(|| d / d.norm());
-            if crate::persistence::new_view(travel_m, self.cfg.window * self.cfg.persist_windows) {
+            if fresh {
                 self.translation
                     .observe(&self.frames[spare], &k, &self.accepted, alpha, moved);
             }
@@ -1360,9 +1367,9 @@ impl Estimator {
         match carry {
             Some((l, _)) => {
                 self.persistence.carry(&l);
-                self.persistence.record(None, travel_m);
+                self.persistence.record(None, fresh);
             }
-            None => self.persistence.record(window_optimum, travel_m),
+            None => self.persistence.record(window_optimum, fresh),
         }
         report.extrinsic = self.accepted;
         report.confidence = self.confidence;

@@ -304,6 +304,9 @@ pub struct ImageStats {
     pub segments_detected: usize,
     pub segments_kept: usize,
     pub line_pixels: usize,
+    /// The share of this image's line pixels that were line pixels of the last image too: 1 for the
+    /// same view again (a vehicle at rest), low once the view moved.
+    pub line_overlap: f32,
 }
 
 /// The image-feature stage. Every buffer, the line detector's included, is sized in
@@ -329,6 +332,8 @@ pub struct ImageFeatures {
     lsd_offset: f64,
     /// What [`ImageFeatures::detect`] left for [`ImageFeatures::render`]: segments found, first row.
     detected: Option<(usize, usize)>,
+    /// The last image's line pixels (either class; 0 above its first row).
+    prev_lines: Vec<u8>,
     /// A camera's map into the pinhole view and its raw grayscale, when the two differ (a
     /// distorted camera, or one finer than the view; see [`crate::camera`]).
     undistort: Option<(Undistortion, Vec<u8>)>,
@@ -419,6 +424,7 @@ impl ImageFeatures {
             lsd_offset: lsd_subsample_offset(cfg_scale),
             detected: None,
             undistort: None,
+            prev_lines: vec![0; w * h],
             raw_size: (w, h),
         }
     }
@@ -577,6 +583,7 @@ impl ImageFeatures {
         let (segments_detected, row_start) = self.detected.take().ok_or(ImageError::NotDetected)?;
         let w = self.width;
         let line_pixels = self.render_lines(row_start);
+        let line_overlap = self.overlap_with_last(row_start, line_pixels);
         let top = row_start * w;
         let radii = [
             self.cfg.coarse_contrast_radius_px,
@@ -612,7 +619,26 @@ impl ImageFeatures {
             segments_detected,
             segments_kept: self.segments.len(),
             line_pixels,
+            line_overlap,
         })
+    }
+
+    /// [`ImageStats::line_overlap`], and this image's line pixels kept for the next.
+    fn overlap_with_last(&mut self, row_start: usize, line_pixels: usize) -> f32 {
+        let top = row_start * self.width;
+        let [h, v] = &self.lines;
+        let mut shared = 0usize;
+        for ((p, &a), &b) in self.prev_lines[top..]
+            .iter_mut()
+            .zip(&h[top..])
+            .zip(&v[top..])
+        {
+            let on = a | b;
+            shared += (on & *p) as usize;
+            *p = on;
+        }
+        self.prev_lines[..top].fill(0);
+        shared as f32 / line_pixels.max(1) as f32
     }
 
     fn fill_gray(&mut self, image: &ImageView<'_>) {

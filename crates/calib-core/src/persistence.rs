@@ -2,35 +2,33 @@
 //! few frames wanders with the scene as the car drives (on the validation stretch's 16-ring
 //! variant, with nothing drifting, the 3-frame optimum's roll went +0.2°, −0.7°, −1.25° on three
 //! consecutive frames). A correction the odometry did not see is taken only when the windows before
-//! it, which share no frame with it, found the same one, and the vehicle moved between them: at
-//! rest every window sees the same scene, and their agreement is that scene's bias agreeing with
-//! itself (OpenCalib's one frame looped as a vehicle at rest, a 1° roll offset: the windows agreed
-//! on a roll 1.64° off).
+//! it, which share no frame with it, found the same one, and saw other views: at rest every window
+//! sees the same scene, and their agreement is that scene's bias agreeing with itself (OpenCalib's
+//! one frame looped as a vehicle at rest, a 1° roll offset: the windows agreed on a roll 1.64° off).
 
 use crate::geometry::{Pose, pose_delta};
 
 /// Frames of history: enough for 4 disjoint windows of 3 frames.
 const LEN: usize = 16;
 
-/// Travel (metres) the agreeing windows must span to be windows of different scenes: far above
-/// NDT's step at rest (millimetres); 9 frames at 10 Hz cover it from 2.2 m/s (8 km/h) on, KITTI's
-/// drive in two frames.
+/// Travel (metres) over the windows' 9 frames that makes their views different by itself: far above
+/// NDT's step at rest (millimetres); 9 frames at 10 Hz cover it from 2.2 m/s (8 km/h) on.
 pub const MIN_TRAVEL_M: f64 = 2.0;
 
-/// Whether a frame that moved `step_m` from the last one shows the translation profile a new view:
-/// at the pace the windows need to cover [`MIN_TRAVEL_M`] over `frames` frames. At rest a frame adds
-/// no evidence the last did not (OpenCalib's frame looped: the profile moved the translation 3 cm
-/// off the calibration after 29 copies of one scene).
-pub fn new_view(step_m: f64, frames: usize) -> bool {
-    step_m * frames.max(1) as f64 >= MIN_TRAVEL_M
+/// A frame shows a view of its own when the vehicle moved at the pace of [`MIN_TRAVEL_M`] over
+/// `frames` frames, or when most of its line pixels are new (`line_overlap` below ½): along a
+/// corridor NDT can see no travel (the synthetic street of seed 3: 2–3 cm a frame at 10 m/s), but
+/// the image moves. At rest both fail: the same image has the same lines (overlap 1).
+pub fn new_view(step_m: f64, line_overlap: f32, frames: usize) -> bool {
+    step_m * frames.max(1) as f64 >= MIN_TRAVEL_M || line_overlap < 0.5
 }
 
 /// The window search's optimum of the last frames, newest last, as absolute extrinsics (`None`: the
 /// search found nothing better than the published one, or the window straddled a mount jump).
 pub struct Persistence {
     ring: [Option<Pose>; LEN],
-    /// The odometry's step of each frame (metres; 0 after a reset).
-    travel: [f64; LEN],
+    /// Each frame was a view of its own ([`new_view`]).
+    fresh: [bool; LEN],
     len: usize,
     head: usize,
 }
@@ -39,7 +37,7 @@ impl Default for Persistence {
     fn default() -> Self {
         Persistence {
             ring: [None; LEN],
-            travel: [0.0; LEN],
+            fresh: [false; LEN],
             len: 0,
             head: 0,
         }
@@ -53,10 +51,10 @@ impl Persistence {
         self.head = 0;
     }
 
-    /// This frame's window optimum, and the odometry's step into it (metres).
-    pub fn record(&mut self, optimum: Option<Pose>, travel_m: f64) {
+    /// This frame's window optimum, and whether the frame was a view of its own.
+    pub fn record(&mut self, optimum: Option<Pose>, fresh: bool) {
         self.ring[self.head] = optimum;
-        self.travel[self.head] = travel_m;
+        self.fresh[self.head] = fresh;
         self.head = (self.head + 1) % LEN;
         self.len = (self.len + 1).min(LEN);
     }
@@ -69,17 +67,17 @@ impl Persistence {
     }
 
     /// The optima `lag`, `2·lag`, …, `(windows − 1)·lag` frames before this one exist and are within
-    /// `tol_rad` of `candidate` in every rotation axis, and the vehicle travelled [`MIN_TRAVEL_M`]
-    /// over the frames since the oldest of them. `windows` ≤ 1: always.
+    /// `tol_rad` of `candidate` in every rotation axis, and at least half the frames since the oldest
+    /// of them were views of their own. `windows` ≤ 1: always.
     pub fn agrees(&self, candidate: &Pose, lag: usize, windows: usize, tol_rad: f64) -> bool {
         if windows <= 1 {
             return true;
         }
         let frames = ((windows - 1) * lag.max(1)).min(self.len);
-        let travelled: f64 = (1..=frames)
-            .map(|back| self.travel[(self.head + LEN - back) % LEN])
-            .sum();
-        if travelled < MIN_TRAVEL_M {
+        let fresh = (1..=frames)
+            .filter(|&back| self.fresh[(self.head + LEN - back) % LEN])
+            .count();
+        if 2 * fresh < frames {
             return false;
         }
         (1..windows).all(|w| {
@@ -114,7 +112,7 @@ mod tests {
         let tol = 0.3f64.to_radians();
         let mut steady = Persistence::default();
         for f in 0..7 {
-            steady.record(Some(rot([-1.0 + 0.02 * f as f64, -1.1, 1.1])), 1.0);
+            steady.record(Some(rot([-1.0 + 0.02 * f as f64, -1.1, 1.1])), true);
         }
         let now = rot([-0.9, -1.0, 1.2]);
         assert!(steady.agrees(&now, 3, 3, tol));
@@ -124,14 +122,14 @@ mod tests {
 
         let mut wander = Persistence::default();
         for roll in [0.2, -0.1, 0.0, -0.7, -0.6, -0.9, 0.1] {
-            wander.record(Some(rot([0.3, 0.0, roll])), 1.0);
+            wander.record(Some(rot([0.3, 0.0, roll])), true);
         }
         assert!(!wander.agrees(&rot([0.3, 0.0, -1.25]), 3, 3, tol));
 
         // A window that found nothing breaks the agreement; a change clears the history.
         let mut gap = Persistence::default();
         for f in 0..7 {
-            gap.record((f != 4).then(|| rot([-1.0, -1.1, 1.1])), 1.0);
+            gap.record((f != 4).then(|| rot([-1.0, -1.1, 1.1])), true);
         }
         assert!(!gap.agrees(&now, 3, 3, tol));
 
@@ -139,7 +137,7 @@ mod tests {
         let l = rot([0.5, -0.5, 0.5]);
         let mut jumped = Persistence::default();
         for _ in 0..7 {
-            jumped.record(Some(now), 1.0);
+            jumped.record(Some(now), true);
         }
         jumped.carry(&l);
         assert!(jumped.agrees(&(l * now), 3, 3, tol));
@@ -150,7 +148,7 @@ mod tests {
         // At rest the windows see one scene: no agreement counts.
         let mut parked = Persistence::default();
         for _ in 0..7 {
-            parked.record(Some(now), 0.001);
+            parked.record(Some(now), false);
         }
         assert!(!parked.agrees(&now, 3, 3, tol));
         assert!(parked.agrees(&now, 3, 1, tol));

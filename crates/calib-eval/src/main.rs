@@ -253,7 +253,7 @@ fn run(args: Args) -> Result<()> {
             rep.evaluations,
             update_ms
         );
-        tracing::debug!(frame = f, local_map = ?rep.local_map, lidar = ?rep.lidar, "frame detail");
+        tracing::debug!(frame = f, local_map = ?rep.local_map, lidar = ?rep.lidar, image = ?rep.image, "frame detail");
         if overlay_frames.contains(&f) {
             let path = args.out.join(format!("overlay_{f:04}.png"));
             // Lines and points are drawn on the view the estimator saw, when it is not the image.
