@@ -8,6 +8,7 @@
 //! frame: `pixel ~ K · T_cam_lidar · X`.
 pub mod beams;
 pub mod camera;
+pub mod config;
 pub mod estimator;
 pub mod geometry;
 pub mod image_features;
