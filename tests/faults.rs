@@ -9,8 +9,7 @@ use calib_ipc::producer::{ProducerConfig, SensorProducer};
 use calib_ipc::services::Opener;
 use calib_ipc::{Prefix, now_ns};
 use calib_msgs::{
-    CameraFrameHeader, CameraInfo, LidarScanHeader, PIXEL_GRAY8, PIXEL_RGB8, POINTS_XYZI_F32,
-    SCHEMA_VERSION,
+    CameraFrameHeader, LidarScanHeader, PIXEL_GRAY8, PIXEL_RGB8, POINTS_XYZI_F32, SCHEMA_VERSION,
 };
 use calib_sidecar::state::read as read_state;
 use calib_system_tests::kitti_drive;
@@ -82,15 +81,9 @@ fn bad_frames_over_ipc_are_dropped_counted_and_named_and_the_daemon_keeps_going(
     .expect("producer");
     // A fusion process that subscribed and then hung: it never reads.
     let _stuck = ExtrinsicsSubscriber::new(&opener).expect("stuck subscriber");
-    p.publish_camera_info(CameraInfo {
-        width: k.width,
-        height: k.height,
-        fx: k.fx,
-        fy: k.fy,
-        cx: k.cx,
-        cy: k.cy,
-        ..Default::default()
-    })
+    p.publish_camera_info(calib_sidecar::camera_info::camera_info(
+        &calib_core::Camera::pinhole(k),
+    ))
     .expect("camera info");
     eventually(Duration::from_secs(10), "the daemon subscribes", || {
         (p.subscribers() == (1, 1)).then_some(())
