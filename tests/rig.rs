@@ -139,7 +139,7 @@ fn mean_err(r: &serde_json::Value) -> f64 {
 
 /// KITTI frames 0–35 as a folder of frames with a rig.json, under the paper's drift: with the scans
 /// as `.bin` or as PCD in scan order the estimates are the KITTI reader's; shuffled (an unorganised
-/// cloud whose beams are found from elevation) they stay close.
+/// cloud whose beams are found from elevation, or read on its measured angular grid) they stay close.
 #[test]
 fn kitti_frames_as_a_folder_in_scan_order_and_shuffled() {
     let drive = kitti_drive();
@@ -187,6 +187,23 @@ fn kitti_frames_as_a_folder_in_scan_order_and_shuffled() {
         // another frame) and the means were 0.093 against 0.077.
         if scans == ScanFiles::ShuffledPcd {
             assert!((mean_err(&r) - mean_err(&base)).abs() < 0.05, "{name}");
+            // The same shuffled clouds on the grid their points have (the k-d tree's spacing, no
+            // beams): measured 0.064.
+            let grid_out = dir.join("grid");
+            let g = eval(&[
+                "--rig",
+                rig.to_str().expect("utf-8"),
+                "--frames-dir",
+                folder.to_str().expect("utf-8"),
+                "--paper-drift",
+                "1",
+                "--set",
+                "ring_grid=1",
+                "--out",
+                grid_out.to_str().expect("utf-8"),
+            ]);
+            eprintln!("shuffled, grid: mean {:.3} deg", mean_err(&g));
+            assert!((mean_err(&g) - mean_err(&base)).abs() < 0.05, "grid");
         } else {
             assert!(
                 diff < 0.005,

@@ -393,6 +393,14 @@ impl EstimatorConfig {
             "min_vertical_span_deg" => self.lidar.min_vertical_span_deg = v as f32,
             "max_line_width_px" => self.lidar.max_line_width_px = v as f32,
             "deskew" => self.lidar.deskew = v != 0.0,
+            // 1: rows and columns from the measured angular grid, whatever the scan order.
+            "ring_grid" => {
+                self.lidar.ring_mode = if v != 0.0 {
+                    crate::lidar_features::RingMode::Grid
+                } else {
+                    crate::lidar_features::RingMode::ScanOrder
+                }
+            }
             "image_delay_s" => {
                 self.lidar.image_delay_s = v;
                 self.lidar.image_delay_known = true;

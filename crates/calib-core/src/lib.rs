@@ -19,6 +19,7 @@ pub mod ndt;
 pub mod persistence;
 pub mod score;
 pub mod search;
+pub mod spacing;
 pub mod translation;
 
 pub use camera::{Camera, CameraModel, Undistortion};

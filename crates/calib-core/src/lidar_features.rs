@@ -21,6 +21,10 @@ pub enum RingMode {
     /// drivers); the ring count follows from the data. Falls back to elevation when the order is not
     /// ring-major.
     ScanOrder,
+    /// Rows and columns at the angular spacing the points themselves have, measured once with a
+    /// k-d tree ([`crate::spacing`]): for a cloud with neither scan order nor beams. Also where
+    /// `ScanOrder` ends when the cloud has neither.
+    Grid,
     /// Bin the elevation angle into `rings` equal rows between `min_deg` and `max_deg`.
     Elevation {
         rings: u32,
@@ -47,10 +51,6 @@ pub enum Sweep {
 #[derive(Clone, Debug)]
 pub struct LidarConfig {
     pub ring_mode: RingMode,
-    /// Elevation binning used when the scan order does not give rings.
-    pub fallback_rings: u32,
-    pub fallback_min_deg: f32,
-    pub fallback_max_deg: f32,
     pub min_range_m: f32,
     pub max_range_m: f32,
     /// Along a ring, a neighbour farther by more than this share of the range makes a vertical line
@@ -104,9 +104,6 @@ impl Default for LidarConfig {
     fn default() -> Self {
         LidarConfig {
             ring_mode: RingMode::ScanOrder,
-            fallback_rings: 64,
-            fallback_min_deg: -24.9,
-            fallback_max_deg: 2.0,
             min_range_m: 2.0,
             max_range_m: 80.0,
             vertical_jump_rel: 1.0 / 12.0,
@@ -340,6 +337,8 @@ pub struct LidarFeatures {
     ring_spacing: f32,
     /// The rings of clouds in no scan order.
     beams: Beams,
+    /// The angular grid of clouds with neither scan order nor beams, once measured.
+    grid: Option<crate::spacing::AngularGrid>,
 }
 
 /// Candidate kinds by the side their background lies on: the ring above / below (horizontal line
@@ -372,6 +371,7 @@ impl LidarFeatures {
             members: Vec::with_capacity(cells),
             ring_spacing: 0.007,
             beams: Beams::new(),
+            grid: None,
         }
     }
 
@@ -526,14 +526,20 @@ impl LidarFeatures {
                     rings,
                     min_deg,
                     max_deg,
-                } => (rings, min_deg, max_deg),
-                RingMode::ScanOrder => (
-                    self.cfg.fallback_rings,
-                    self.cfg.fallback_min_deg,
-                    self.cfg.fallback_max_deg,
-                ),
+                } => (rings as usize, min_deg, max_deg),
+                RingMode::ScanOrder | RingMode::Grid => {
+                    // A sensor property: measured on the first cloud that needs it.
+                    if self.grid.is_none() {
+                        self.grid = crate::spacing::measure(pts, self.cfg.min_range_m * 1.5);
+                    }
+                    let Some(g) = self.grid else {
+                        return (0, 0);
+                    };
+                    let rows = ((g.max_elev - g.min_elev) / g.row_step).round() as usize + 1;
+                    (rows, g.min_elev.to_degrees(), g.max_elev.to_degrees())
+                }
             };
-            rings = self.rings_from_elevation(pts, count as usize, lo, hi);
+            rings = self.rings_from_elevation(pts, count, lo, hi);
             stats_current = false;
         }
         if !stats_current {
