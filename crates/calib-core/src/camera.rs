@@ -369,14 +369,23 @@ mod tests {
         assert_eq!(CameraModel::opencv(&[0.1; 6]), None);
     }
 
-    /// A straight edge imaged through barrel distortion is curved in the raw image and straight again
-    /// in the view: the view's edge pixels sit on one line within a pixel.
+    /// A straight edge imaged through barrel distortion (OpenCV's model, and a fisheye) is curved in
+    /// the raw image and straight again in the view: the view's edge pixels sit on one line within a
+    /// pixel.
     #[test]
     fn remap_straightens_a_distorted_edge() {
-        let cam = Camera {
-            k: k(640, 480),
-            model: CameraModel::opencv(&[-0.3, 0.08, 0.0, 0.0]).unwrap(),
-        };
+        for model in [
+            CameraModel::opencv(&[-0.3, 0.08, 0.0, 0.0]).unwrap(),
+            CameraModel::Fisheye([-0.05, 0.01, 0.0, 0.0]),
+        ] {
+            straightens(Camera {
+                k: k(640, 480),
+                model,
+            });
+        }
+    }
+
+    fn straightens(cam: Camera) {
         // The scene: bright above the plane line y = 0.25 x - 0.1 (normalised), dark below. Render
         // the raw image by inverting the distortion of each raw pixel with a fixed-point iteration.
         let (w, h) = (640usize, 480usize);
@@ -406,7 +415,11 @@ mod tests {
                 worst = worst.max((e as f64 - 0.5 - want).abs());
             }
         }
-        assert!(worst < 1.0, "edge off the straight line by {worst} px");
+        assert!(
+            worst < 1.0,
+            "{:?}: edge off the straight line by {worst} px",
+            cam.model
+        );
         assert!(map.valid_fraction() > 0.5 && map.valid_fraction() <= 1.0);
     }
 

@@ -179,3 +179,85 @@ fn read_timestamps(path: &Path, frames: usize) -> Result<Option<Vec<f64>>, ReadE
     }
     Ok(Some(out))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn folder(tag: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("calib-frames-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    fn rig(size_from_images: bool) -> Rig {
+        let k = calib_core::Intrinsics {
+            fx: 50.0,
+            fy: 50.0,
+            cx: 32.0,
+            cy: 24.0,
+            width: 64,
+            height: 48,
+        };
+        Rig {
+            camera: calib_core::Camera::pinhole(k),
+            t_cam_lidar: calib_core::Pose::identity(),
+            time_offset_s: None,
+            size_from_images,
+        }
+    }
+
+    fn scan(path: &Path, n: usize) {
+        let mut b = Vec::new();
+        for i in 0..n {
+            for v in [i as f32, 1.0, 2.0, 0.5] {
+                b.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        std::fs::write(path, b).unwrap();
+    }
+
+    /// JPEG and PNG frames paired with their scans by name, in name order, at 10 Hz without
+    /// timestamps.txt; a rig without a size takes the first image's.
+    #[test]
+    fn pairs_jpeg_and_png_by_name_in_order() {
+        let d = folder("pair");
+        image::RgbImage::from_pixel(64, 48, image::Rgb([10, 200, 30]))
+            .save(d.join("b.jpg"))
+            .unwrap();
+        image::GrayImage::new(64, 48).save(d.join("a.png")).unwrap();
+        scan(&d.join("a.bin"), 3);
+        scan(&d.join("b.bin"), 5);
+        let f = FramesDir::open(&d, rig(false)).unwrap();
+        let stems: Vec<_> = f.frames.iter().map(|f| f.stem.as_str()).collect();
+        assert_eq!(stems, ["a", "b"]);
+        assert_eq!((f.frames[0].stamp_s, f.frames[1].stamp_s), (0.0, 0.1));
+        let (img, pts) = f.load(1).unwrap();
+        assert_eq!((img.width, img.height, pts.len()), (64, 48, 5));
+        assert_eq!(img.format, calib_core::PixelFormat::Rgb8);
+        // A decoded JPEG is close to its colour, not equal.
+        assert!(img.data[1] > 180 && img.data[0] < 40);
+        let mut wrong = rig(true);
+        wrong.camera.k.width = 10;
+        assert_eq!(FramesDir::open(&d, wrong).unwrap().rig.camera.k.width, 64);
+    }
+
+    #[test]
+    fn timestamps_must_match_the_frames_and_increase() {
+        let d = folder("stamps");
+        image::GrayImage::new(64, 48).save(d.join("a.png")).unwrap();
+        scan(&d.join("a.bin"), 3);
+        image::GrayImage::new(64, 48).save(d.join("b.png")).unwrap();
+        scan(&d.join("b.bin"), 3);
+        std::fs::write(d.join("timestamps.txt"), "5.0\n5.25\n").unwrap();
+        let f = FramesDir::open(&d, rig(false)).unwrap();
+        assert_eq!(f.frames[1].stamp_s, 5.25);
+        std::fs::write(d.join("timestamps.txt"), "5.0\n4.0\n").unwrap();
+        let e = FramesDir::open(&d, rig(false)).unwrap_err().to_string();
+        assert!(e.contains("timestamps.txt, line 2"), "{e}");
+        std::fs::write(d.join("timestamps.txt"), "5.0\n").unwrap();
+        let e = FramesDir::open(&d, rig(false)).unwrap_err().to_string();
+        assert!(e.contains("1 times for 2 frames"), "{e}");
+    }
+}
