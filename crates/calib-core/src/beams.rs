@@ -93,8 +93,9 @@ impl Beams {
 
     /// Each point's beam into `ring_of`; the number of beams, or 0 when the histogram shows fewer
     /// than 4 or more than `max_beams`, no gaps between them, or leaves more than a tenth of the
-    /// points between them (not a multi-beam spinning sensor). Points nearer than `near_m` to the origin are left out of the histogram: a beam's own
-    /// offset from the sensor's centre moves their elevation.
+    /// points between them (not a multi-beam spinning sensor). Points nearer than `near_m` to the
+    /// origin are left out of the histogram: a beam's own offset from the sensor's centre moves
+    /// their elevation.
     pub fn assign(
         &mut self,
         pts: &[[f32; 4]],
@@ -232,9 +233,10 @@ impl Beams {
         let mut top = sharpness(&best);
         // (tilt step in degrees, origin step in metres), coarse to fine; each stage searches
         // ±4 of its own steps around the best so far (the first cold one the whole reach). From
-        // the last frame it reaches 0.48°, and the next frame goes on from there: reaching 1° (a
+        // the last frame it reaches 0.48°, and the next frame goes on from there. Reaching 1° (a
         // paper-protocol step tilts the cones by 0.7°) measured no better on KITTI's scans
-        // shuffled (mean 0.152° against 0.140°, paper seeds 1–3) at twice the evaluations.
+        // shuffled, at twice the evaluations: 0.119 / 0.180 / 0.158° (paper seeds 1–3) against
+        // 0.088 / 0.157 / 0.174° after it was narrowed (the three-bin sums came in between).
         let stages: &[(f32, f32)] = if warm {
             &[(0.1, 0.02), (0.02, 0.005)]
         } else {

@@ -221,9 +221,8 @@ impl Undistortion {
         }
     }
 
-    /// The raw grayscale `src` (the camera's size) resampled into `out` (the view's size). Bilinear:
-    /// at a third of the size this aliases fine texture, which LSD's own Gaussian pre-filter (at
-    /// its 0.8 scale) mostly removes.
+    /// The raw grayscale `src` (the camera's size) resampled into `out` (the view's size),
+    /// bilinear (at a third of the size it does not average the pixels it skips).
     pub fn remap(&self, src: &[u8], out: &mut [u8]) {
         use rayon::prelude::*;
         let sw = self.src_width;

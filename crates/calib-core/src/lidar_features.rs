@@ -18,8 +18,8 @@ pub struct ScanView<'a> {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum RingMode {
     /// From the scan order: a new ring starts where the azimuth wraps (KITTI, most spinning LiDAR
-    /// drivers); the ring count follows from the data. Falls back to elevation when the order is not
-    /// ring-major.
+    /// drivers); the ring count follows from the data. When the order is not ring-major, the beams
+    /// of the elevation histogram ([`crate::beams`]), else [`RingMode::Grid`].
     ScanOrder,
     /// Rows and columns at the angular spacing the points themselves have, measured once with a
     /// k-d tree ([`crate::spacing`]): for a cloud with neither scan order nor beams. Also where
@@ -509,8 +509,11 @@ impl LidarFeatures {
             rings = self.rings_from_order(pts);
             // Wraps of the azimuth make rings only in a ring-major scan: a shuffled or merged cloud
             // wraps too, into "rings" that span the whole field of view.
-            if rings >= 2 && !self.ring_stats(pts, rings) {
-                rings = 0;
+            if rings >= 2 {
+                self.ring_means(pts, rings);
+                if !self.rings_are_ring_major(pts, rings) {
+                    rings = 0;
+                }
             }
         }
         let mut stats_current = rings >= 2;
@@ -543,7 +546,7 @@ impl LidarFeatures {
             stats_current = false;
         }
         if !stats_current {
-            self.ring_stats(pts, rings);
+            self.ring_means(pts, rings);
         }
         let mut order = [0u16; MAX_RINGS];
         for (i, o) in order.iter_mut().enumerate().take(rings) {
@@ -582,12 +585,9 @@ impl LidarFeatures {
         (rings, cols)
     }
 
-    /// Each ring's mean elevation (into `ring_elev_sum` / `ring_count`); whether the rings are
-    /// rings: most points (in the cloud's order) lie within half a ring step of the elevation of the
-    /// point before them on the same ring. Along a ring of a spinning sensor the elevation changes
-    /// slowly (by the beam's offset from the origin, or a tilted frame's sine over the azimuth), while
-    /// a "ring" cut from a cloud in no scan order jumps across the field of view from point to point.
-    fn ring_stats(&mut self, pts: &[[f32; 4]], rings: usize) -> bool {
+    /// Each point's elevation (into `elev`) and each ring's mean (into `ring_elev_sum` /
+    /// `ring_count`).
+    fn ring_means(&mut self, pts: &[[f32; 4]], rings: usize) {
         self.ring_elev_sum[..rings].fill(0.0);
         self.ring_count[..rings].fill(0);
         for (i, p) in pts.iter().enumerate() {
@@ -599,6 +599,14 @@ impl LidarFeatures {
                 self.ring_count[r] += 1;
             }
         }
+    }
+
+    /// Whether rings cut from the order (after [`Self::ring_means`]) are rings: most points lie
+    /// within half a ring step of the elevation of the point before them on the same ring. Along a
+    /// ring of a spinning sensor the elevation changes slowly (by the beam's offset from the origin,
+    /// or a tilted frame's sine over the azimuth), while a "ring" cut from a cloud in no scan order
+    /// jumps across the field of view from point to point.
+    fn rings_are_ring_major(&self, pts: &[[f32; 4]], rings: usize) -> bool {
         let (mut lo, mut hi, mut n) = (f64::INFINITY, f64::NEG_INFINITY, 0usize);
         for r in 0..rings {
             if self.ring_count[r] > 0 {

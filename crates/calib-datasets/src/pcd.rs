@@ -70,7 +70,7 @@ pub fn read_pcd(path: &Path) -> Result<Cloud, ReadError> {
         }
         if let (Some((i, name)), Some(times)) = (it, cloud.time_s.as_mut()) {
             // Ouster's `t` counts nanoseconds, as an integer.
-            let scale = if name == "t" && !fields[i].kind().is_float() {
+            let scale = if name == "t" && !matches!(fields[i], Field::F32(_) | Field::F64(_)) {
                 1e-9
             } else {
                 1.0
@@ -85,16 +85,6 @@ pub fn read_pcd(path: &Path) -> Result<Cloud, ReadError> {
         ));
     }
     Ok(cloud)
-}
-
-trait KindExt {
-    fn is_float(&self) -> bool;
-}
-
-impl KindExt for pcd_rs::ValueKind {
-    fn is_float(&self) -> bool {
-        matches!(self, pcd_rs::ValueKind::F32 | pcd_rs::ValueKind::F64)
-    }
 }
 
 /// A field's first element as f64 (NaN for an empty one).

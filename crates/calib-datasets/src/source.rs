@@ -143,6 +143,18 @@ impl FrameSource {
         }
     }
 
+    /// Capture time of frame `j` as the `f`-th frame of a replay looping a range of `range_len`
+    /// frames: one frame looped is a vehicle at rest, whose time goes on (10 Hz); a longer range
+    /// keeps its stamps, so each seam is a time jump back and the local map starts afresh instead
+    /// of registering the end of the drive onto its start.
+    pub fn looped_stamp_s(&self, j: usize, f: usize, range_len: usize) -> f64 {
+        if range_len == 1 {
+            self.stamp_s(j) + f as f64 * 0.1
+        } else {
+            self.stamp_s(j)
+        }
+    }
+
     pub fn kitti_raw(dir: &Path) -> Result<Self, ReadError> {
         Ok(FrameSource::Kitti(RawDrive::open(dir)?))
     }

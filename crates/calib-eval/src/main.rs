@@ -195,12 +195,7 @@ fn run(args: Args) -> Result<()> {
             frame.scan = keep_rings(&frame.scan, args.keep_rings);
         }
         apply_drift(&mut frame.scan, &t_calib, &d);
-        // One frame looped is a vehicle at rest: its time goes on (10 Hz). A longer range looped
-        // keeps its stamps, so each seam is a time jump back and the local map starts afresh
-        // instead of registering the end of the drive onto its start.
-        if range.len() == 1 {
-            frame.stamp_s += f as f64 * 0.1;
-        }
+        frame.stamp_s = source.looped_stamp_s(j, f, range.len());
         let truth = d * t_calib;
         let t0 = Instant::now();
         let rep = est

@@ -214,12 +214,7 @@ fn run(args: Args) -> Result<()> {
             FrameSource::Synthetic { .. } | FrameSource::Folder(_) => Some(source.load(j)?),
             FrameSource::Kitti(_) => None,
         };
-        // One frame looped is a vehicle at rest: its time goes on (10 Hz), as in calib-eval.
-        let stamp_s = if range.len() == 1 {
-            source.stamp_s(j) + f as f64 * 0.1
-        } else {
-            source.stamp_s(j)
-        };
+        let stamp_s = source.looped_stamp_s(j, f, range.len());
         // The schedule is absolute, so it does not drift; recorded stamps restart each loop.
         let due = stamp_s;
         let wait_until = match rate {
