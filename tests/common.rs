@@ -290,3 +290,24 @@ pub fn opencalib_sample() -> PathBuf {
     );
     p
 }
+
+/// The Python with the interop packages (`rosbags`, `cyclonedds`, `numpy`) that `.ci/run` installs
+/// into a virtual environment and names in `CALIB_INTEROP_PYTHON`. Panics when it is not there:
+/// the interop tests must never pass by skipping.
+pub fn interop_python() -> PathBuf {
+    let p = std::env::var_os("CALIB_INTEROP_PYTHON").map(PathBuf::from);
+    match p {
+        Some(p) if p.is_file() => p,
+        _ => panic!(
+            "CALIB_INTEROP_PYTHON must name a Python with rosbags, cyclonedds and numpy; .ci/run \
+             makes one (python3 -m venv V && V/bin/pip install -r tests/interop/requirements.txt)"
+        ),
+    }
+}
+
+/// A script of `tests/interop`.
+pub fn interop_script(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("interop")
+        .join(name)
+}

@@ -1,6 +1,9 @@
 //! Data sources for the calibrator: KITTI raw and object readers, rig files, folders of frames and
 //! PCD clouds, the DRIFT.json drift schedule, and
 //! a seeded synthetic street world with exact ground truth.
+pub mod bag;
+#[cfg(feature = "cli")]
+pub mod cli;
 pub mod drift;
 pub mod error;
 pub mod frames_dir;
@@ -8,6 +11,7 @@ pub mod kitti;
 pub mod pcd;
 pub mod rig;
 pub mod rings;
+pub mod ros_msgs;
 pub mod source;
 pub mod synthetic;
 

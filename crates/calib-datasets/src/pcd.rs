@@ -17,7 +17,7 @@ pub struct Cloud {
 }
 
 /// Names drivers give the per-point time (Ouster `t` in ns; Velodyne `time`, Hesai `timestamp`, in s).
-const TIME_FIELDS: [&str; 3] = ["time", "timestamp", "t"];
+pub(crate) const TIME_FIELDS: [&str; 3] = ["time", "timestamp", "t"];
 
 pub fn read_pcd(path: &Path) -> Result<Cloud, ReadError> {
     let bad = |e: pcd_rs::Error| ReadError::format(path, format!("not a readable PCD: {e}"));
@@ -114,14 +114,27 @@ impl Cloud {
         let Some(ring) = &self.ring else {
             return self.points;
         };
-        let mut idx: Vec<usize> = (0..self.points.len()).collect();
-        let az = |i: usize| self.points[i][1].atan2(self.points[i][0]);
-        match &self.time_s {
-            Some(t) => idx.sort_by(|&a, &b| ring[a].cmp(&ring[b]).then(t[a].total_cmp(&t[b]))),
-            None => idx.sort_by(|&a, &b| ring[a].cmp(&ring[b]).then(az(a).total_cmp(&az(b)))),
-        }
-        idx.into_iter().map(|i| self.points[i]).collect()
+        let azimuth: Vec<f32> = self.points.iter().map(|p| p[1].atan2(p[0])).collect();
+        scan_order(ring, self.time_s.as_deref(), &azimuth)
+            .into_iter()
+            .map(|i| self.points[i])
+            .collect()
     }
+}
+
+/// The indices of a cloud's points ring by ring, each ring in its sweep order: by time when there
+/// is one, else by ascending azimuth (as KITTI's files).
+pub fn scan_order(ring: &[u16], time_s: Option<&[f64]>, azimuth: &[f32]) -> Vec<usize> {
+    let mut idx: Vec<usize> = (0..ring.len()).collect();
+    match time_s {
+        Some(t) => idx.sort_by(|&a, &b| ring[a].cmp(&ring[b]).then(t[a].total_cmp(&t[b]))),
+        None => idx.sort_by(|&a, &b| {
+            ring[a]
+                .cmp(&ring[b])
+                .then(azimuth[a].total_cmp(&azimuth[b]))
+        }),
+    }
+    idx
 }
 
 #[cfg(test)]

@@ -196,8 +196,20 @@ fn parse_rig_json(v: &Value, path: &Path) -> Result<Rig, ReadError> {
         Some(d) => numbers(d, "camera.D", path)?,
     };
     let model = model(name, &d, "camera.D", path)?;
+    let (t_cam_lidar, time_offset_s) = extrinsic_fields(v, path)?;
+    Ok(Rig {
+        camera: Camera { k, model },
+        t_cam_lidar,
+        time_offset_s,
+        size_from_images: false,
+    })
+}
+
+/// `T_cam_lidar` and the optional `time_offset_s` of a rig.json (or of a file with only those).
+fn extrinsic_fields(v: &Value, path: &Path) -> Result<(Pose, Option<f64>), ReadError> {
     let t = numbers(
-        v.get("T_cam_lidar").ok_or_else(|| missing("T_cam_lidar"))?,
+        v.get("T_cam_lidar")
+            .ok_or_else(|| ReadError::format(path, "missing field T_cam_lidar".into()))?,
         "T_cam_lidar",
         path,
     )?;
@@ -214,12 +226,22 @@ fn parse_rig_json(v: &Value, path: &Path) -> Result<Rig, ReadError> {
                 })?,
         ),
     };
-    Ok(Rig {
-        camera: Camera { k, model },
-        t_cam_lidar: pose(&t, "T_cam_lidar", path)?,
-        time_offset_s,
-        size_from_images: false,
-    })
+    Ok((pose(&t, "T_cam_lidar", path)?, time_offset_s))
+}
+
+/// The initial extrinsic of a source that brings its own camera (a bag), and the camera timing
+/// when the file has one: a JSON file with `T_cam_lidar` (and optionally `time_offset_s`; a
+/// rig.json is one, its camera is not used), or a KITTI drive folder (its calibration, and
+/// [`crate::KITTI_IMAGE_DELAY_S`]).
+pub fn read_extrinsic(path: &Path) -> Result<(Pose, Option<f64>), ReadError> {
+    if path.is_dir() {
+        let drive = crate::RawDrive::open(path)?;
+        return Ok((
+            drive.calibration.t_cam_lidar,
+            Some(crate::KITTI_IMAGE_DELAY_S),
+        ));
+    }
+    extrinsic_fields(&read_json(path)?, path)
 }
 
 /// The one top-level object of an OpenCalib JSON file (named after the sensor pair), its `param`.

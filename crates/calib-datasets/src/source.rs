@@ -1,4 +1,5 @@
-//! One interface over the frame sources the tools replay: a KITTI raw drive or the synthetic world.
+//! One interface over the frame sources the tools replay: a KITTI raw drive, a folder of frames, a
+//! rosbag2 bag, or the synthetic world.
 
 use std::path::Path;
 
@@ -7,6 +8,7 @@ use calib_core::geometry::{Intrinsics, Pose};
 
 use calib_core::Camera;
 
+use crate::bag::{Bag, BagTopics};
 use crate::error::ReadError;
 use crate::frames_dir::FramesDir;
 use crate::kitti::{Image, RawDrive, read_png, read_velodyne_bin};
@@ -29,6 +31,12 @@ pub enum FrameSource {
     Kitti(RawDrive),
     /// A folder of frames with its rig.
     Folder(Box<FramesDir>),
+    /// A rosbag2 bag with the initial extrinsic and the camera timing given beside it.
+    Bag {
+        bag: Box<Bag>,
+        t_cam_lidar: Pose,
+        time_offset_s: Option<f64>,
+    },
     Synthetic {
         world: Box<SyntheticWorld>,
         frames: usize,
@@ -62,15 +70,19 @@ impl std::error::Error for SourceError {}
 pub const KITTI_IMAGE_DELAY_S: f64 = 0.005;
 
 impl FrameSource {
-    /// The frames a tool replays: the KITTI raw drive at `kitti` or the `folder` of frames
-    /// `(rig, dir)` (all of it, or `--frames A..B`), else `--frames N` (default 60) frames of the
-    /// synthetic street of `synthetic_seed`.
+    /// The frames a tool replays: the KITTI raw drive at `kitti`, the `folder` of frames
+    /// `(rig, dir)`, or the `bag` `(path, topics, initial extrinsic)` (all of it, or `--frames
+    /// A..B`), else `--frames N` (default 60) frames of the synthetic street of `synthetic_seed`.
     pub fn select(
         kitti: Option<&Path>,
         folder: Option<(&Path, &Path)>,
+        bag: Option<(&Path, BagTopics, &Path)>,
         synthetic_seed: u64,
         frames: Option<&str>,
     ) -> Result<(Self, std::ops::Range<usize>), SourceError> {
+        if let Some((path, topics, initial)) = bag {
+            return Self::bag(path, topics, initial, frames);
+        }
         if let Some((rig, dir)) = folder {
             return Self::folder(rig, dir, frames);
         }
@@ -107,6 +119,26 @@ impl FrameSource {
         Ok((src, range))
     }
 
+    /// The frames of a rosbag2 bag (`--mcap`) on `topics`, all of them or `--frames A..B`, starting
+    /// from the extrinsic in `initial` (see [`crate::rig::read_extrinsic`]).
+    pub fn bag(
+        path: &Path,
+        topics: BagTopics,
+        initial: &Path,
+        frames: Option<&str>,
+    ) -> Result<(Self, std::ops::Range<usize>), SourceError> {
+        let (t_cam_lidar, time_offset_s) =
+            crate::rig::read_extrinsic(initial).map_err(SourceError::Read)?;
+        let bag = Bag::open(path, topics).map_err(SourceError::Read)?;
+        let src = FrameSource::Bag {
+            bag: Box::new(bag),
+            t_cam_lidar,
+            time_offset_s,
+        };
+        let range = parse_frame_range(frames, src.len()).map_err(SourceError::Frames)?;
+        Ok((src, range))
+    }
+
     /// The estimator's defaults with this source's sensor timing: the moment its images show after
     /// the LiDAR faced the camera (see [`KITTI_IMAGE_DELAY_S`]; the synthetic camera exposes at
     /// that moment; a rig's `time_offset_s`, when it has one), and, for a rig, the azimuth the
@@ -120,6 +152,14 @@ impl FrameSource {
                 cfg.lidar.trigger_azimuth = camera_azimuth(&f.rig.t_cam_lidar);
                 f.rig.time_offset_s
             }
+            FrameSource::Bag {
+                t_cam_lidar,
+                time_offset_s,
+                ..
+            } => {
+                cfg.lidar.trigger_azimuth = camera_azimuth(t_cam_lidar);
+                *time_offset_s
+            }
         };
         cfg.lidar.image_delay_s = delay.unwrap_or(0.0);
         cfg.lidar.image_delay_known = delay.is_some();
@@ -130,6 +170,7 @@ impl FrameSource {
     pub fn camera(&self) -> Camera {
         match self {
             FrameSource::Folder(f) => f.rig.camera,
+            FrameSource::Bag { bag, .. } => bag.camera,
             _ => Camera::pinhole(self.intrinsics()),
         }
     }
@@ -139,6 +180,7 @@ impl FrameSource {
         match self {
             FrameSource::Kitti(d) => d.frames[j].stamp_s,
             FrameSource::Folder(d) => d.frames[j].stamp_s,
+            FrameSource::Bag { bag, .. } => bag.frames[j].stamp_s,
             FrameSource::Synthetic { world, .. } => world.stamp_s(j),
         }
     }
@@ -170,6 +212,7 @@ impl FrameSource {
         match self {
             FrameSource::Kitti(d) => d.frames.len(),
             FrameSource::Folder(d) => d.frames.len(),
+            FrameSource::Bag { bag, .. } => bag.frames.len(),
             FrameSource::Synthetic { frames, .. } => *frames,
         }
     }
@@ -182,6 +225,7 @@ impl FrameSource {
         match self {
             FrameSource::Kitti(d) => d.calibration.intrinsics,
             FrameSource::Folder(d) => d.rig.camera.k,
+            FrameSource::Bag { bag, .. } => bag.camera.k,
             FrameSource::Synthetic { world, .. } => world.intrinsics,
         }
     }
@@ -191,15 +235,18 @@ impl FrameSource {
         match self {
             FrameSource::Kitti(d) => d.calibration.t_cam_lidar,
             FrameSource::Folder(d) => d.rig.t_cam_lidar,
+            FrameSource::Bag { t_cam_lidar, .. } => *t_cam_lidar,
             FrameSource::Synthetic { world, .. } => world.t_cam_lidar,
         }
     }
 
-    /// Frame `j`'s name in reports: the drive's file stem, or `synthetic-NNNN`.
+    /// Frame `j`'s name in reports: the drive's file stem, `cloud-NNNNNN` (the cloud's place on its
+    /// topic), or `synthetic-NNNN`.
     pub fn frame_name(&self, j: usize) -> String {
         match self {
             FrameSource::Kitti(d) => d.frames[j].stem.clone(),
             FrameSource::Folder(d) => d.frames[j].stem.clone(),
+            FrameSource::Bag { bag, .. } => format!("cloud-{:06}", bag.frames[j].cloud_index),
             FrameSource::Synthetic { .. } => format!("synthetic-{j:04}"),
         }
     }
@@ -235,6 +282,15 @@ impl FrameSource {
                     image,
                     scan,
                     stamp_s: d.frames[j].stamp_s,
+                })
+            }
+            FrameSource::Bag { bag, .. } => {
+                let (image, scan) = bag.load(j)?;
+                Ok(Frame {
+                    source: self.frame_name(j),
+                    image,
+                    scan,
+                    stamp_s: bag.frames[j].stamp_s,
                 })
             }
             FrameSource::Synthetic { world, .. } => {

@@ -38,6 +38,8 @@ struct Args {
     /// *-intrinsic.json and *-extrinsic.json. Its T_cam_lidar is the truth before the drift.
     #[arg(long, requires = "frames_dir")]
     rig: Option<PathBuf>,
+    #[command(flatten)]
+    bag: calib_datasets::cli::BagArgs,
     /// Seed of the synthetic street world.
     #[arg(long)]
     synthetic: Option<u64>,
@@ -111,18 +113,31 @@ fn run(args: Args) -> Result<()> {
         args.kitti_raw.is_some(),
         args.synthetic.is_some(),
         args.frames_dir.is_some(),
+        args.bag.mcap.is_some(),
     ];
     if sources.iter().filter(|&&s| s).count() != 1 {
         bail!(
-            "give exactly one of --kitti-raw DRIVE_DIR, --synthetic SEED or --rig RIG --frames-dir DIR"
+            "give exactly one of --kitti-raw DRIVE_DIR, --synthetic SEED, --rig RIG --frames-dir DIR \
+             or --mcap BAG --initial-extrinsic FILE"
         );
     }
     let (source, range) = FrameSource::select(
         args.kitti_raw.as_deref(),
         args.rig.as_deref().zip(args.frames_dir.as_deref()),
+        args.bag.input(),
         args.synthetic.unwrap_or(1),
         args.frames.as_deref(),
     )?;
+    if let FrameSource::Bag { bag, .. } = &source
+        && bag.unpaired_clouds > 0
+    {
+        eprintln!(
+            "calib-eval: {} clouds on {} have no image within {} ms; left out",
+            bag.unpaired_clouds,
+            bag.topics.cloud,
+            calib_datasets::bag::PAIR_TOLERANCE_S * 1e3
+        );
+    }
     if args.loops == 0 {
         bail!("--loops must be at least 1");
     }

@@ -1,5 +1,5 @@
 //! `kitti-replay`: the replay producer. Publishes a KITTI raw drive, a folder of frames with its rig,
-//! or the synthetic street through
+//! a rosbag2 bag, or the synthetic street through
 //! the producer shim as a camera and a LiDAR would, optionally with a simulated mount drift applied to
 //! the LiDAR points, and the true extrinsic of every scan on the ground-truth service (evaluation only).
 
@@ -34,6 +34,9 @@ struct Args {
     /// The rig of --frames-dir (rig.json, an OpenCalib calib.txt or intrinsic/extrinsic folder).
     #[arg(long, requires = "frames_dir")]
     rig: Option<PathBuf>,
+    /// A bag is replayed at --rate (`recorded`: its stamps), with the bag's camera info.
+    #[command(flatten)]
+    bag: calib_datasets::cli::BagArgs,
     /// Seed of the synthetic street world (the default source, seed 1, when no --kitti-raw is given).
     #[arg(long)]
     synthetic: Option<u64>,
@@ -140,6 +143,7 @@ fn run(args: Args) -> Result<()> {
     let (source, range) = FrameSource::select(
         args.kitti_raw.as_deref(),
         args.rig.as_deref().zip(args.frames_dir.as_deref()),
+        args.bag.input(),
         args.synthetic.unwrap_or(1),
         args.frames.as_deref(),
     )?;
@@ -211,7 +215,9 @@ fn run(args: Args) -> Result<()> {
         // Rendering a synthetic frame (or decoding a folder's PCD) takes a while: do it before the
         // schedule point.
         let loaded = match &source {
-            FrameSource::Synthetic { .. } | FrameSource::Folder(_) => Some(source.load(j)?),
+            FrameSource::Synthetic { .. } | FrameSource::Folder(_) | FrameSource::Bag { .. } => {
+                Some(source.load(j)?)
+            }
             FrameSource::Kitti(_) => None,
         };
         let stamp_s = source.looped_stamp_s(j, f, range.len());
@@ -242,7 +248,11 @@ fn run(args: Args) -> Result<()> {
                     Duration::from_secs_f64(l.clamp(0.0, 0.09))
                 })
             }
-            (_, None, FrameSource::Synthetic { .. } | FrameSource::Folder(_)) => Duration::ZERO,
+            (
+                _,
+                None,
+                FrameSource::Synthetic { .. } | FrameSource::Folder(_) | FrameSource::Bag { .. },
+            ) => Duration::ZERO,
         };
         let image_due = wait_until.unwrap_or_else(Instant::now);
         let scan_seq = producer.next_scan_sequence();
@@ -282,7 +292,10 @@ fn run(args: Args) -> Result<()> {
                     })
                     .with_context(|| format!("{}", files.scan.display()))?;
             }
-            (FrameSource::Synthetic { .. } | FrameSource::Folder(_), frame) => {
+            (
+                FrameSource::Synthetic { .. } | FrameSource::Folder(_) | FrameSource::Bag { .. },
+                frame,
+            ) => {
                 let mut frame = frame.map_or_else(|| source.load(j), Ok)?;
                 if args.keep_rings > 1 {
                     frame.scan = calib_datasets::keep_rings(&frame.scan, args.keep_rings);

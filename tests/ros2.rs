@@ -1,0 +1,157 @@
+//! ROS 2 interop against software that is not ours: bags written by the Python `rosbags` library
+//! read by `calib-eval --mcap`, and our own bags (`kitti-to-bag`) read by `rosbags`.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use calib_system_tests::{built, interop_python, interop_script, kitti_drive};
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("calib-ros2-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("scratch dir");
+    d
+}
+
+fn eval(args: &[&std::ffi::OsStr], out: &Path) -> serde_json::Value {
+    let o = Command::new(built("calib-eval", "bin", "calib-eval"))
+        .args(args)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .expect("calib-eval runs");
+    assert!(
+        o.status.success(),
+        "calib-eval {args:?} failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_slice(&std::fs::read(out.join("report.json")).expect("report.json"))
+        .expect("valid JSON")
+}
+
+/// Frame by frame, the estimates of two reports agree to `tol` (every element of T_cam_lidar) and
+/// they have the same states.
+fn assert_same_estimates(a: &serde_json::Value, b: &serde_json::Value, tol: f64) {
+    let (fa, fb) = (
+        a["frames"].as_array().expect("frames"),
+        b["frames"].as_array().expect("frames"),
+    );
+    assert_eq!(fa.len(), fb.len());
+    for (x, y) in fa.iter().zip(fb) {
+        assert_eq!(x["state"], y["state"], "frame {}", x["frame"]);
+        let t = |v: &serde_json::Value| -> Vec<f64> {
+            v["T_cam_lidar"]
+                .as_array()
+                .expect("T_cam_lidar")
+                .iter()
+                .map(|e| e.as_f64().expect("number"))
+                .collect()
+        };
+        for (p, q) in t(x).iter().zip(t(y)) {
+            assert!((p - q).abs() <= tol, "frame {}: {p} vs {q}", x["frame"]);
+        }
+    }
+}
+
+fn os(s: &str) -> &std::ffi::OsStr {
+    s.as_ref()
+}
+
+#[test]
+fn a_bag_written_by_rosbags_gives_the_kitti_folder_estimates_frame_by_frame() {
+    let dir = scratch("rosbags");
+    let bag = dir.join("bag");
+    let drive = kitti_drive();
+    let st = Command::new(interop_python())
+        .arg(interop_script("rosbags_write_kitti.py"))
+        .arg(&drive)
+        .arg(&bag)
+        .status()
+        .expect("python runs");
+    assert!(st.success(), "rosbags_write_kitti.py failed");
+    let drift = ["--paper-drift", "1"].map(os);
+    let mut from_bag = vec![
+        os("--mcap"),
+        bag.as_os_str(),
+        os("--image-topic"),
+        os("/camera/image_raw/compressed"),
+        os("--initial-extrinsic"),
+        drive.as_os_str(),
+    ];
+    from_bag.extend(drift);
+    let mut from_folder = vec![os("--kitti-raw"), drive.as_os_str()];
+    from_folder.extend(drift);
+    let a = eval(&from_bag, &dir.join("bag-eval"));
+    let b = eval(&from_folder, &dir.join("folder-eval"));
+    assert_eq!(a["frames"].as_array().map(Vec::len), Some(36));
+    // The stamps go through nanoseconds in the bag: the estimates differ in the last bits only.
+    assert_same_estimates(&a, &b, 1e-9);
+    // Under the paper's drift the bag run corrects as the folder run does (0.077° today).
+    let mean = a["summary"]["rot_mean_deg"].as_f64().expect("rot_mean_deg");
+    assert!(mean < 0.15, "mean per-axis error {mean}°");
+}
+
+#[test]
+fn kitti_to_bag_writes_a_bag_rosbags_reads_and_the_evaluator_replays() {
+    let dir = scratch("ours");
+    let bag = dir.join("drive13");
+    let drive = kitti_drive();
+    let o = Command::new(built("calib-ros2", "bin", "kitti-to-bag"))
+        .arg(&drive)
+        .arg(&bag)
+        .args(["--frames", "0..12", "--keep-rings", "2"])
+        .output()
+        .expect("kitti-to-bag runs");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // rosbags reads every message of it, and its clouds are the 32-ring scans.
+    let check = "import sys\n\
+        from rosbags.rosbag2 import Reader\n\
+        from rosbags.typesys import Stores, get_typestore\n\
+        ts = get_typestore(Stores.ROS2_HUMBLE)\n\
+        n = {}\n\
+        with Reader(sys.argv[1]) as r:\n\
+        \x20   for c, t, raw in r.messages():\n\
+        \x20       m = ts.deserialize_cdr(raw, c.msgtype)\n\
+        \x20       n[c.topic] = n.get(c.topic, 0) + 1\n\
+        \x20       if c.topic == '/lidar/points': assert 40000 < m.width < 70000, m.width\n\
+        \x20       if c.topic == '/camera/image_raw': assert (m.width, m.height, m.encoding) == (1242, 375, 'rgb8')\n\
+        \x20       if c.topic == '/camera/camera_info': assert m.distortion_model == 'plumb_bob' and m.p[0] > 700\n\
+        print(sorted(n.items()))\n";
+    let o = Command::new(interop_python())
+        .args(["-c", check])
+        .arg(&bag)
+        .output()
+        .expect("python runs");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        String::from_utf8_lossy(&o.stdout).trim(),
+        "[('/camera/camera_info', 12), ('/camera/image_raw', 12), ('/lidar/points', 12)]"
+    );
+    // The evaluator on the bag, from the extrinsic file beside it, is the folder run.
+    let ext = bag.join("extrinsic.json");
+    let a = eval(
+        &[
+            os("--mcap"),
+            bag.as_os_str(),
+            os("--initial-extrinsic"),
+            ext.as_os_str(),
+            os("--axis-drift"),
+            os("2"),
+        ],
+        &dir.join("bag-eval"),
+    );
+    let b = eval(
+        &[
+            os("--kitti-raw"),
+            drive.as_os_str(),
+            os("--frames"),
+            os("0..12"),
+            os("--keep-rings"),
+            os("2"),
+            os("--axis-drift"),
+            os("2"),
+        ],
+        &dir.join("folder-eval"),
+    );
+    assert_same_estimates(&a, &b, 1e-9);
+}
