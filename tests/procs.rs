@@ -32,11 +32,24 @@ impl Scene {
 
     /// Start one of the sidecar's binaries with `--prefix` set; stderr goes to `<dir>/<name>.log`.
     pub fn spawn(&self, bin: &str, log: &str, args: &[&str]) -> Proc {
-        let exe = built("calib-sidecar", "bin", bin);
+        self.spawn_from("calib-sidecar", bin, log, args, &[])
+    }
+
+    /// Start binary `bin` of `package` with `--prefix` set and the environment `env` added.
+    pub fn spawn_from(
+        &self,
+        package: &str,
+        bin: &str,
+        log: &str,
+        args: &[&str],
+        env: &[(&str, &str)],
+    ) -> Proc {
+        let exe = built(package, "bin", bin);
         let log_path = self.path(log);
         let child = Command::new(exe)
             .args(["--prefix", &self.prefix])
             .args(args)
+            .envs(env.iter().copied())
             .stdout(Stdio::null())
             .stderr(std::fs::File::create(&log_path).expect("log file"))
             .spawn()

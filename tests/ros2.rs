@@ -1,9 +1,12 @@
 //! ROS 2 interop against software that is not ours: bags written by the Python `rosbags` library
-//! read by `calib-eval --mcap`, and our own bags (`kitti-to-bag`) read by `rosbags`.
+//! read by `calib-eval --mcap`, our own bags (`kitti-to-bag`) read by `rosbags`, and the bridge
+//! talking to Eclipse Cyclone DDS (Python) on its own ROS_DOMAIN_ID.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::time::Duration;
 
+use calib_system_tests::procs::{Scene, eventually, json_lines, matrix};
 use calib_system_tests::{built, interop_python, interop_script, kitti_drive};
 
 fn scratch(name: &str) -> PathBuf {
@@ -154,4 +157,140 @@ fn kitti_to_bag_writes_a_bag_rosbags_reads_and_the_evaluator_replays() {
         &dir.join("folder-eval"),
     );
     assert_same_estimates(&a, &b, 1e-9);
+}
+
+/// A ROS_DOMAIN_ID of this test alone: DDS tests of parallel runs must not hear each other.
+fn domain(k: u32) -> String {
+    ((std::process::id() % 110) * 2 + k + 1).to_string()
+}
+
+/// One DDS test at a time: each starts a daemon, the bridge and a Cyclone DDS process.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+fn cyclone(script: &str, args: &[&str], domain: &str) -> std::process::Output {
+    Command::new(interop_python())
+        .current_dir(interop_script(""))
+        .arg(interop_script(script))
+        .args(args)
+        .env("ROS_DOMAIN_ID", domain)
+        .output()
+        .expect("python runs")
+}
+
+#[test]
+fn a_late_cyclone_dds_subscriber_gets_the_extrinsic_on_tf_static() {
+    let _serial = serial();
+    let scene = Scene::new("tf-static");
+    let dom = domain(0);
+    let env = [("ROS_DOMAIN_ID", dom.as_str())];
+    let mut daemon = scene.daemon("daemon.log", &kitti_drive(), &["--reset"]);
+    let mut bridge = scene.spawn_from("calib-ros2", "ros2-bridge", "bridge.log", &[], &env);
+    let (mut l, jsonl) = scene.listener("channel", &["--count", "1"]);
+    assert_eq!(l.wait(Duration::from_secs(20)), Some(0));
+    let channel = json_lines(&jsonl).into_iter().next().expect("one message");
+    // Cyclone DDS joins 3 s after the bridge published.
+    std::thread::sleep(Duration::from_secs(3));
+    let o = cyclone("cyclone_tf_listen.py", &["5"], &dom);
+    assert!(
+        o.status.success(),
+        "{}\nbridge log:\n{}",
+        String::from_utf8_lossy(&o.stderr),
+        bridge.log_text()
+    );
+    let tf: serde_json::Value = serde_json::from_slice(&o.stdout).expect("JSON");
+    assert_eq!(tf["frame_id"], "camera");
+    assert_eq!(tf["child_frame_id"], "lidar");
+    let q: Vec<f64> = tf["rotation_xyzw"]
+        .as_array()
+        .expect("quaternion")
+        .iter()
+        .map(|v| v.as_f64().expect("number"))
+        .collect();
+    let t: Vec<f64> = tf["translation"]
+        .as_array()
+        .expect("translation")
+        .iter()
+        .map(|v| v.as_f64().expect("number"))
+        .collect();
+    let r =
+        nalgebra::UnitQuaternion::new_normalize(nalgebra::Quaternion::new(q[3], q[0], q[1], q[2]))
+            .to_rotation_matrix();
+    let m = matrix(&channel);
+    for i in 0..3 {
+        for j in 0..3 {
+            assert!((r[(i, j)] - m[i * 4 + j]).abs() < 1e-9, "R[{i}][{j}]");
+        }
+        assert!((t[i] - m[i * 4 + 3]).abs() < 1e-9, "t[{i}]");
+    }
+    assert_eq!(tf["diagnostics"]["message"], "initial", "{tf}");
+    assert_eq!(tf["diagnostics"]["values"]["miscalibrated"], "false");
+    bridge.interrupt();
+    daemon.interrupt();
+}
+
+#[test]
+fn cyclone_dds_sensor_messages_reach_the_daemon_through_the_bridge_and_bad_ones_are_dropped() {
+    let _serial = serial();
+    let scene = Scene::new("dds-sensors");
+    let dom = domain(1);
+    let env = [("ROS_DOMAIN_ID", dom.as_str())];
+    let mut daemon = scene.daemon("daemon.log", &kitti_drive(), &["--reset"]);
+    let report = scene.path("bridge-latency.json");
+    let mut bridge = scene.spawn_from(
+        "calib-ros2",
+        "ros2-bridge",
+        "bridge.log",
+        &["--latency-report", report.to_str().expect("utf-8")],
+        &env,
+    );
+    let (mut listener, jsonl) = scene.listener("channel", &[]);
+    let drive = kitti_drive();
+    let o = cyclone(
+        "cyclone_publish_kitti.py",
+        &[drive.to_str().expect("utf-8"), "30", "10", "--malformed"],
+        &dom,
+    );
+    assert!(
+        o.status.success(),
+        "{}\nbridge log:\n{}",
+        String::from_utf8_lossy(&o.stderr),
+        bridge.log_text()
+    );
+    // The daemon judged frames from Cyclone's messages, after the bad ones as well.
+    let msgs = eventually(Duration::from_secs(10), "the daemon's estimates", || {
+        let m = json_lines(&jsonl);
+        (m.iter().filter(|m| !m["frame"].is_null()).count() >= 20).then_some(m)
+    });
+    assert!(
+        msgs.iter()
+            .any(|m| m["frame"].as_u64().is_some_and(|f| f > 25))
+    );
+    bridge.interrupt();
+    listener.interrupt();
+    daemon.interrupt();
+    let r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&report).expect("bridge report")).expect("JSON");
+    let c = &r["counters"];
+    assert_eq!(c["clouds_published"], 30, "{r}");
+    assert_eq!(c["images_published"], 30, "{r}");
+    // 3 rounds of an unknown encoding, a cloud that does not fit its point_step, and no CDR.
+    assert_eq!(c["malformed_dropped"], 9, "{r}");
+    let log = bridge.log_text();
+    for what in ["yuv422", "does not fit point_step", "undecodable CDR"] {
+        assert!(log.contains(what), "bridge log lacks {what:?}:\n{log}");
+    }
+    assert!(
+        r["dds_arrival_to_shim_publish"]["cloud"]["p99_ms"]
+            .as_f64()
+            .is_some()
+    );
+    // Nothing bad reached the daemon.
+    let d: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(scene.path("latency.json")).expect("daemon report"))
+            .expect("JSON");
+    assert_eq!(d["counters"]["rejected"], 0, "{d}");
 }

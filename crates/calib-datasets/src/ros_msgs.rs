@@ -179,10 +179,35 @@ pub fn encode<T: Serialize>(msg: &T) -> Vec<u8> {
 }
 
 impl<D: AsRef<[u8]>> Image<D> {
-    /// The image as a frame: `mono8` stays gray, the colour encodings become RGB.
-    pub fn to_frame(&self) -> Result<Frame, MsgError> {
+    /// The frame's pixel format (`mono8` stays gray, the colour encodings become RGB), once the
+    /// size, step and data are checked to hold the image.
+    pub fn pixel_format(&self) -> Result<PixelFormat, MsgError> {
+        let (bpp, _) = self.encoding_layout()?;
         let (w, h) = (self.width as usize, self.height as usize);
-        let (bpp, order): (usize, [usize; 3]) = match self.encoding.as_str() {
+        if w == 0 || h == 0 {
+            return bad(format!("image is {w}x{h}"));
+        }
+        let step = self.step as usize;
+        let data = self.data.as_ref();
+        if step < w * bpp || data.len() < step * (h - 1) + w * bpp {
+            return bad(format!(
+                "{w}x{h} {} needs step ≥ {} and {} data bytes; step is {step}, data {}",
+                self.encoding,
+                w * bpp,
+                step * h,
+                data.len()
+            ));
+        }
+        Ok(if bpp == 1 {
+            PixelFormat::Gray8
+        } else {
+            PixelFormat::Rgb8
+        })
+    }
+
+    /// Bytes per pixel and the R, G, B channels' places.
+    fn encoding_layout(&self) -> Result<(usize, [usize; 3]), MsgError> {
+        Ok(match self.encoding.as_str() {
             "mono8" => (1, [0, 0, 0]),
             "rgb8" => (3, [0, 1, 2]),
             "bgr8" => (3, [2, 1, 0]),
@@ -193,40 +218,48 @@ impl<D: AsRef<[u8]>> Image<D> {
                     "encoding {e:?} is not supported (mono8, rgb8, bgr8, rgba8, bgra8)"
                 ));
             }
-        };
-        if w == 0 || h == 0 {
-            return bad(format!("image is {w}x{h}"));
-        }
-        let step = self.step as usize;
-        let data = self.data.as_ref();
-        if step < w * bpp || data.len() < step * (h - 1) + w * bpp {
+        })
+    }
+
+    /// Write the pixels, unpadded, gray or RGB, into `out` (`width · height` pixels of the
+    /// [`Self::pixel_format`] it checked): straight into a shared-memory loan, say.
+    pub fn write_pixels(&self, out: &mut [u8]) -> Result<(), MsgError> {
+        let format = self.pixel_format()?;
+        let (bpp, order) = self.encoding_layout()?;
+        let (w, h) = (self.width as usize, self.height as usize);
+        let out_bpp = format.bytes_per_pixel();
+        if out.len() != w * h * out_bpp {
             return bad(format!(
-                "{}x{} {} needs step ≥ {} and {} data bytes; step is {step}, data {}",
-                w,
-                h,
-                self.encoding,
-                w * bpp,
-                step * h,
-                data.len()
+                "{} bytes for a {w}x{h} image of {out_bpp} bytes a pixel",
+                out.len()
             ));
         }
-        let rows = (0..h).map(|r| &data[r * step..r * step + w * bpp]);
-        let (format, out) = if bpp == 1 {
-            (PixelFormat::Gray8, rows.flatten().copied().collect())
-        } else {
-            let mut out = Vec::with_capacity(w * h * 3);
-            for row in rows {
-                for px in row.chunks_exact(bpp) {
-                    out.extend(order.iter().map(|&c| px[c]));
+        let data = self.data.as_ref();
+        let step = self.step as usize;
+        for (r, dst) in out.chunks_exact_mut(w * out_bpp).enumerate() {
+            let src = &data[r * step..r * step + w * bpp];
+            if bpp == out_bpp && order == [0, 1, 2] || bpp == 1 {
+                dst.copy_from_slice(src);
+            } else {
+                for (d, px) in dst.chunks_exact_mut(3).zip(src.chunks_exact(bpp)) {
+                    d.copy_from_slice(&[px[order[0]], px[order[1]], px[order[2]]]);
                 }
             }
-            (PixelFormat::Rgb8, out)
-        };
+        }
+        Ok(())
+    }
+
+    /// The image as a frame.
+    pub fn to_frame(&self) -> Result<Frame, MsgError> {
+        let format = self.pixel_format()?;
+        let mut data =
+            vec![0; self.width as usize * self.height as usize * format.bytes_per_pixel()];
+        self.write_pixels(&mut data)?;
         Ok(Frame {
             width: self.width,
             height: self.height,
             format,
-            data: out,
+            data,
         })
     }
 }
@@ -449,14 +482,28 @@ impl CloudLayout {
         }
     }
 
+    /// One coordinate as f32: little-endian float32, what nearly every driver writes, read
+    /// directly; anything else through [`Self::value`].
+    #[inline]
+    fn coord(&self, data: &[u8], i: usize, f: FieldAt) -> f32 {
+        if f.datatype == datatype::FLOAT32 && !self.big_endian {
+            let at = i * self.step + f.offset;
+            let mut b = [0u8; 4];
+            b.copy_from_slice(&data[at..at + 4]);
+            f32::from_le_bytes(b)
+        } else {
+            self.value(data, i, f) as f32
+        }
+    }
+
     /// Point `i` as `[x, y, z, intensity]` (intensity 0 when the cloud has none).
+    #[inline]
     pub fn point(&self, data: &[u8], i: usize) -> [f32; 4] {
         [
-            self.value(data, i, self.x) as f32,
-            self.value(data, i, self.y) as f32,
-            self.value(data, i, self.z) as f32,
-            self.intensity
-                .map_or(0.0, |f| self.value(data, i, f) as f32),
+            self.coord(data, i, self.x),
+            self.coord(data, i, self.y),
+            self.coord(data, i, self.z),
+            self.intensity.map_or(0.0, |f| self.coord(data, i, f)),
         ]
     }
 

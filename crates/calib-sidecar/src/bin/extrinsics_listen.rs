@@ -74,7 +74,12 @@ fn run(args: Args) -> Result<()> {
         if setup.node.wait(Duration::ZERO).is_err() {
             break;
         }
-        let msgs = sub.wait(Duration::from_millis(200))?;
+        let msgs = match sub.wait(Duration::from_millis(200)) {
+            Ok(m) => m,
+            // A termination signal interrupts the wait: a clean stop, not an error.
+            Err(_) if setup.node.wait(Duration::ZERO).is_err() => break,
+            Err(e) => return Err(e.into()),
+        };
         truth_sub.poll(|t| {
             truths.insert(t.lidar_sequence, t.t_cam_lidar);
         })?;
