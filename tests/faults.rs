@@ -303,17 +303,17 @@ fn a_daemon_killed_mid_run_restarts_from_its_last_accepted_extrinsic() {
         "the restarted daemon reconnected to the running producer"
     );
     let log = daemon.log_text();
-    // The log's fields are styled (ANSI escapes) around `=`: look for the words, then the count.
+    // A log written to a file carries no terminal colour codes.
+    assert!(
+        !log.contains('\u{1b}'),
+        "ANSI escapes in the log file:\n{log}"
+    );
     let resumed_line = log
         .lines()
         .find(|l| l.contains("resuming from persisted state"))
         .unwrap_or_else(|| panic!("{log}"));
-    let plain: String = resumed_line
-        .split('\u{1b}')
-        .map(|part| part.split_once('m').map_or(part, |(_, rest)| rest))
-        .collect();
     assert!(
-        plain.contains(&format!("accepted_updates={n}")),
+        resumed_line.contains(&format!("accepted_updates={n}")),
         "{resumed_line}"
     );
     assert!(
