@@ -47,7 +47,8 @@ fn shedding_daemon(
     let toml = scene.path("daemon.toml");
     std::fs::write(
         &toml,
-        format!("[daemon]\nupdate_deadline_ms = {deadline_ms}\n"),
+        // At full rate: shedding is what these tests watch, not the CPU budget's skipped frames.
+        format!("[daemon]\nupdate_deadline_ms = {deadline_ms}\ncpu_budget = 0\n"),
     )
     .expect("write");
     scene.daemon(
@@ -446,6 +447,7 @@ fn under_a_cpu_hog_frames_are_dropped_and_counted_and_nothing_deadlocks() {
     assert_eq!(n("scans_received") + n("lost_in_transport"), frames, "{c}");
     assert_eq!(
         n("frames_processed")
+            + n("frames_lidar_only")
             + n("dropped_under_pressure")
             + n("shed_late")
             + n("unpaired_scans")

@@ -76,7 +76,14 @@ fn kitti_replay_through_the_sidecar_gives_the_offline_estimates() {
     let total = offline.len();
 
     let latency = scene.path("latency.json");
-    let mut daemon = scene.daemon("daemon.log", &drive, &["--reset"]);
+    // Every frame judged, as offline (the CPU budget has its own test below).
+    let full_rate = scene.path("full.toml");
+    std::fs::write(&full_rate, "[daemon]\ncpu_budget = 0\n").expect("config");
+    let mut daemon = scene.daemon(
+        "daemon.log",
+        &drive,
+        &["--reset", "--config", full_rate.to_str().expect("utf-8")],
+    );
     let (mut listener, jsonl) =
         scene.listener("extrinsics", &["--until-frame", &(total - 1).to_string()]);
     // 4 Hz: slow enough that the 2-core machine drops no frame (one sidecar test at a time), so every
@@ -449,4 +456,89 @@ fn a_distorted_rig_folder_through_the_sidecar() {
         after += usize::from(frame >= 10);
     }
     assert!(after > 0, "no message after the step: {lines:?}");
+}
+
+#[test]
+fn on_a_cpu_budget_frames_are_skipped_while_calibrated_and_a_mount_step_is_taken_on_its_frame() {
+    let _serial = serial();
+    let drive = kitti_drive();
+    let scene = Scene::new("budget");
+    // Calibrated, then the mount turns 0.5° at frame 100 (4 loops: 144 frames).
+    let step = delta_pose(&Delta::new(
+        0.2f64.to_radians(),
+        0.45f64.to_radians(),
+        -0.1f64.to_radians(),
+        0.0,
+        0.0,
+        0.0,
+    ));
+    let drift = scene.path("step.json");
+    std::fs::write(
+        &drift,
+        Drift {
+            events: vec![(100, step)],
+        }
+        .to_json(),
+    )
+    .expect("drift file");
+    let latency = scene.path("latency.json");
+    // The default budget, 0.15 of a core.
+    let mut daemon = scene.daemon("daemon.log", &drive, &["--reset"]);
+    let (mut listener, jsonl) = scene.listener("extrinsics", &["--until-frame", "143"]);
+    let mut replay = scene.spawn(
+        "kitti-replay",
+        "replay.log",
+        &[
+            "--kitti-raw",
+            drive.to_str().expect("utf-8"),
+            "--drift",
+            drift.to_str().expect("utf-8"),
+            "--loops",
+            "4",
+            "--rate",
+            "10",
+        ],
+    );
+    replay.succeeds(Duration::from_secs(120));
+    listener.succeeds(Duration::from_secs(60));
+    daemon.interrupt();
+    let lat: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&latency).expect("latency report"))
+            .expect("JSON");
+    let c = &lat["counters"];
+    let n = |k: &str| c[k].as_u64().expect("counter");
+    // Most frames of a calibrated rig get the LiDAR stage only, most of those the odometry alone.
+    assert!(n("frames_lidar_only") > 72, "{lat}");
+    assert!(
+        n("frames_odometry_only") > n("frames_lidar_only") / 2,
+        "{lat}"
+    );
+    assert!(
+        lat["cpu"]["steady_frames"].as_u64().is_some_and(|f| f > 0),
+        "{lat}"
+    );
+    // The step is taken on its own frame, as at full rate: the odometry saw it.
+    let lines = json_lines(&jsonl);
+    let at = |f: u64| {
+        lines
+            .iter()
+            .find(|l| l["frame"].as_u64() == Some(f))
+            .unwrap_or_else(|| panic!("no estimate for frame {f}"))
+    };
+    assert_eq!(at(99)["miscalibrated"], false);
+    assert_eq!(at(100)["miscalibrated"], true, "{}", at(100));
+    let err = |l: &serde_json::Value| {
+        l["rot_err_deg"]
+            .as_array()
+            .expect("per-axis error")
+            .iter()
+            .map(|v| v.as_f64().expect("number").abs())
+            .fold(0.0, f64::max)
+    };
+    assert!(err(at(99)) < 0.05, "{}", at(99));
+    assert!(
+        err(at(100)) < 0.1,
+        "the step corrected on its frame: {}",
+        at(100)
+    );
 }

@@ -114,6 +114,10 @@ pub struct FrameReport {
     pub grey_share: f32,
     /// The refinement took the climb [`Estimator::refine_ahead`] ran before this frame.
     pub climbed_ahead: bool,
+    /// The window's optimum beats the published extrinsic in every frame of a full window: a
+    /// suspicion, not a verdict (the gate's other tests decide that). The daemon's CPU budget
+    /// looks at every frame while there is one.
+    pub window_disagrees: bool,
 }
 
 /// The output of the feature stages, input of [`Estimator::search`].
@@ -511,6 +515,29 @@ impl Estimator {
         self.stages().1.run(scan, stamp_s)
     }
 
+    /// The odometry alone on a scan, NDT onto the one before (the check for a mount that jumped),
+    /// for a frame that is not searched: its scan gets no line points and joins no merged map.
+    pub fn prepare_odometry(
+        &mut self,
+        scan: &ScanView<'_>,
+        stamp_s: f64,
+    ) -> Result<LocalMapStatus, UpdateError> {
+        LidarFeatures::validate(scan).map_err(UpdateError::Scan)?;
+        Ok(self.local.register(scan, stamp_s))
+    }
+
+    /// The rest of the LiDAR stage for the scan [`Estimator::prepare_odometry`] took last, whose
+    /// frame is searched after all (its odometry saw a jump): what [`Estimator::prepare_lidar`]
+    /// would have given.
+    pub fn prepare_lines(
+        &mut self,
+        scan: &ScanView<'_>,
+        status: LocalMapStatus,
+    ) -> (LidarStats, LocalMapStatus) {
+        let (k, t) = (self.k, self.accepted);
+        self.local.add_lines(scan, status, &k, &t)
+    }
+
     /// The search stage on a prepared frame: select its points, push it into the window, detect,
     /// climb, gate, and report.
     pub fn search(&mut self, seq: u64, prepared: Prepared) -> FrameReport {
@@ -570,6 +597,7 @@ impl Estimator {
             evaluations: 0,
             grey_share: 0.0,
             climbed_ahead: false,
+            window_disagrees: false,
         };
         if nh + nv < self.cfg.min_points || image.segments_kept < self.cfg.min_segments {
             return report;
@@ -709,6 +737,7 @@ impl Estimator {
                 z_frame,
             );
             window_optimum = Some(candidate);
+            report.window_disagrees = full && each;
             // On the wide map the climb starts from a grid of `coarse_grid_step_deg`: optima closer
             // than one grid step are one basin (a correction found 0.4° apart on consecutive
             // windows, one coarse step, on the development drive's first frames).

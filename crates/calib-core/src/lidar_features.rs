@@ -248,7 +248,7 @@ impl LineCloud {
 }
 
 /// Counts from one extraction, for logs and the "why no update" state.
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct LidarStats {
     pub points_in: usize,
     pub points_invalid: usize,

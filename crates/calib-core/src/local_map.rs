@@ -155,6 +155,52 @@ impl LocalMap {
             || odometry.advance(scan.points, stamp_s),
             || lidar.extract(scan, k, t, lines),
         );
+        self.finish(status, stats, stamp_s)
+    }
+
+    /// The odometry alone on a scan (NDT onto the one before): the jump check, at a fraction of
+    /// [`LocalMap::ingest`]'s cost. The scan keeps no line points, so it joins no merged map;
+    /// [`LocalMap::add_lines`] gives it them after all.
+    pub(crate) fn register(&mut self, scan: &ScanView<'_>, stamp_s: f64) -> LocalMapStatus {
+        let slot = (self.newest + 1) % self.scans.len();
+        self.newest = slot;
+        let status = self.odometry.advance(scan.points, stamp_s);
+        if let LocalMapStatus::Reset(_) = status {
+            for s in self.scans.iter_mut() {
+                s.valid = false;
+            }
+        }
+        let s = &mut self.scans[slot];
+        s.lines.clear();
+        s.odom = self.odometry.odom;
+        s.stamp_s = stamp_s;
+        s.valid = false;
+        status
+    }
+
+    /// The line points of the scan [`LocalMap::register`] took last, and the merged map: together
+    /// what [`LocalMap::ingest`] gives for it.
+    pub(crate) fn add_lines(
+        &mut self,
+        scan: &ScanView<'_>,
+        status: LocalMapStatus,
+        k: &Intrinsics,
+        t: &Pose,
+    ) -> (LidarStats, LocalMapStatus) {
+        let slot = self.newest;
+        let stamp_s = self.scans[slot].stamp_s;
+        let stats = self.lidar.extract(scan, k, t, &mut self.scans[slot].lines);
+        self.finish(status, stats, stamp_s)
+    }
+
+    /// The newest scan's de-skew and pose, and the merged map of the stored scans.
+    fn finish(
+        &mut self,
+        status: LocalMapStatus,
+        stats: LidarStats,
+        stamp_s: f64,
+    ) -> (LidarStats, LocalMapStatus) {
+        let slot = self.newest;
         if let LocalMapStatus::Reset(_) = status {
             for s in self.scans.iter_mut() {
                 s.valid = false;

@@ -75,3 +75,47 @@ fn maps_without_detected_lines_are_refused() {
         .expect_err("no lines were detected");
     assert!(err.to_string().contains("no image detected"), "{err}");
 }
+
+/// The daemon's budget runs the odometry alone on a frame it does not judge, and completes the
+/// LiDAR stage when that odometry saw a jump: completed, it is the LiDAR stage run in one go, and a
+/// frame with the odometry alone leaves the next frame's local map without its lines only.
+#[test]
+fn the_odometry_then_the_lines_is_the_lidar_stage() {
+    let world = SyntheticWorld::new(3);
+    let new = || {
+        Estimator::new(
+            EstimatorConfig::default(),
+            world.intrinsics,
+            world.t_cam_lidar,
+        )
+    };
+    let (mut whole, mut split) = (new(), new());
+    for i in 0..6 {
+        let f = world.frame(i);
+        let scan = ScanView { points: &f.scan };
+        let a = whole.prepare_lidar(&scan, f.stamp_s).expect("scan");
+        let status = split.prepare_odometry(&scan, f.stamp_s).expect("scan");
+        let b = split.prepare_lines(&scan, status);
+        assert_eq!(a, b, "frame {i}");
+    }
+    // A frame with the odometry alone: the registration is the same, and the next frame merges one
+    // scan fewer.
+    let f = world.frame(6);
+    let scan = ScanView { points: &f.scan };
+    let (_, a) = whole.prepare_lidar(&scan, f.stamp_s).expect("scan");
+    let b = split.prepare_odometry(&scan, f.stamp_s).expect("scan");
+    let step = |s: &calib_core::LocalMapStatus| match *s {
+        calib_core::LocalMapStatus::Registered { step_m, .. } => step_m,
+        calib_core::LocalMapStatus::Reset(_) => f64::NAN,
+    };
+    assert_eq!(step(&a), step(&b));
+    let f = world.frame(7);
+    let scan = ScanView { points: &f.scan };
+    let merged = |s: calib_core::LocalMapStatus| match s {
+        calib_core::LocalMapStatus::Registered { scans, .. } => scans,
+        calib_core::LocalMapStatus::Reset(_) => 0,
+    };
+    let (_, a) = whole.prepare_lidar(&scan, f.stamp_s).expect("scan");
+    let (_, b) = split.prepare_lidar(&scan, f.stamp_s).expect("scan");
+    assert_eq!(merged(b), merged(a) - 1);
+}

@@ -50,6 +50,11 @@ pub struct DaemonConfig {
     /// Frame names carried by the extrinsics messages.
     pub parent_frame: String,
     pub child_frame: String,
+    /// Cores the daemon may spend while the verdict says calibrated (all threads, averaged over a
+    /// few full frames): every scan still goes through the LiDAR stage and its odometry, the image
+    /// stage and search run on as many frames as the rest pays for. A jump the odometry sees, or a
+    /// miscalibrated verdict, runs every frame until the verdict settles. 0: every frame.
+    pub cpu_budget: f64,
 }
 
 impl Default for DaemonConfig {
@@ -63,6 +68,8 @@ impl Default for DaemonConfig {
             update_deadline_ms: 0.0,
             parent_frame: "camera".into(),
             child_frame: "lidar".into(),
+            // 0.15 of a core: what issue #34 allows beside an autonomy stack.
+            cpu_budget: 0.15,
         }
     }
 }
@@ -129,6 +136,9 @@ pub fn parse_config(
     if !(d.pair_tolerance_ms.is_finite() && d.pair_tolerance_ms >= 0.0) {
         return Err(err(path, None, "[daemon] pair_tolerance_ms must be ≥ 0"));
     }
+    if !(d.cpu_budget.is_finite() && d.cpu_budget >= 0.0) {
+        return Err(err(path, None, "[daemon] cpu_budget must be ≥ 0 cores"));
+    }
     if !(d.update_deadline_ms.is_finite() && d.update_deadline_ms >= 0.0) {
         return Err(err(path, None, "[daemon] update_deadline_ms must be ≥ 0"));
     }
@@ -184,6 +194,25 @@ pub fn initial_extrinsic_json(t: &Pose) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_example_file_is_the_defaults() {
+        let p = Path::new("daemon.example.toml");
+        let text = include_str!("../daemon.example.toml");
+        let (d, e) = parse_config(p, text, EstimatorConfig::default()).expect("example parses");
+        let def = DaemonConfig::default();
+        assert_eq!(d.cpu_budget, def.cpu_budget);
+        assert_eq!(d.pair_tolerance_ms, def.pair_tolerance_ms);
+        assert_eq!(d.input_timeout_ms, def.input_timeout_ms);
+        assert_eq!(d.update_deadline_ms, def.update_deadline_ms);
+        assert_eq!(
+            (d.parent_frame, d.child_frame),
+            (def.parent_frame, def.child_frame)
+        );
+        assert_eq!(e.gate_z, EstimatorConfig::default().gate_z);
+        let bad = parse_config(p, "[daemon]\ncpu_budget = -1\n", EstimatorConfig::default());
+        assert!(bad.is_err_and(|e| e.problem.contains("cpu_budget")));
+    }
 
     #[test]
     fn a_kitti_drive_folder_brings_the_kitti_camera_timing() {

@@ -51,6 +51,11 @@ pub struct Counters {
     pub accepted_updates: u64,
     pub state_write_failures: u64,
     pub producer_deaths_seen: u64,
+    /// Frames that went through the LiDAR stage and its odometry only, the CPU budget not
+    /// paying for the image stage and search (a held extrinsic was published for them).
+    pub frames_lidar_only: u64,
+    /// Of those, the frames that got the odometry alone (no line points).
+    pub frames_odometry_only: u64,
 }
 
 pub struct Latency {
@@ -64,6 +69,27 @@ pub struct Latency {
     rss_start_kib: Option<u64>,
     rss_last_kib: Option<u64>,
     rss_max_kib: u64,
+    /// (wall ns, process CPU s) at the first frame handled and at the last, and the frames between.
+    cpu_first: Option<(u64, f64)>,
+    cpu_last: Option<(u64, f64)>,
+    cpu_frames: u64,
+    /// The same from the first frame the CPU budget applied to.
+    steady_first: Option<(u64, f64)>,
+    steady_frames: u64,
+}
+
+/// The CPU the daemon spent (all threads, user + system), from the first frame to the last.
+#[derive(Serialize)]
+pub struct CpuReport {
+    pub ms_per_frame: f64,
+    /// CPU seconds per wall second: cores.
+    pub cores: f64,
+    pub frames: u64,
+    /// From the first frame the budget applied to (the verdict settled) to the last, stretches at
+    /// full rate after a correction included: with nothing drifting, what the budget promises.
+    pub steady_ms_per_frame: Option<f64>,
+    pub steady_cores: Option<f64>,
+    pub steady_frames: u64,
 }
 
 #[derive(Serialize)]
@@ -95,6 +121,7 @@ pub struct LatencyReport {
     pub rss_first_frame_kib: Option<u64>,
     pub rss_last_frame_kib: Option<u64>,
     pub rss_max_kib: u64,
+    pub cpu: Option<CpuReport>,
 }
 
 fn histogram() -> Histogram<u64> {
@@ -121,7 +148,28 @@ impl Latency {
             rss_start_kib: None,
             rss_last_kib: None,
             rss_max_kib: 0,
+            cpu_first: None,
+            cpu_last: None,
+            cpu_frames: 0,
+            steady_first: None,
+            steady_frames: 0,
         }
+    }
+
+    /// A frame (full or LiDAR-only) handled by `now_ns`, the process's CPU time `cpu_s` then,
+    /// `steady`: whether the CPU budget applies.
+    pub fn record_cpu(&mut self, now_ns: u64, cpu_s: f64, steady: bool) {
+        match self.steady_first {
+            None if steady => self.steady_first = Some((now_ns, cpu_s)),
+            None => {}
+            Some(_) => self.steady_frames += 1,
+        }
+        if self.cpu_first.is_none() {
+            self.cpu_first = Some((now_ns, cpu_s));
+        } else {
+            self.cpu_frames += 1;
+        }
+        self.cpu_last = Some((now_ns, cpu_s));
     }
 
     pub fn record(&mut self, t: &StageTimes) {
@@ -168,8 +216,34 @@ impl Latency {
             rss_first_frame_kib: self.rss_start_kib,
             rss_last_frame_kib: self.rss_last_kib,
             rss_max_kib: self.rss_max_kib,
+            cpu: match (self.cpu_first, self.cpu_last) {
+                (Some((t0, c0)), Some((t1, c1))) if self.cpu_frames > 0 && t1 > t0 => {
+                    let steady = self.steady_first.filter(|_| self.steady_frames > 0);
+                    Some(CpuReport {
+                        ms_per_frame: (c1 - c0) * 1e3 / self.cpu_frames as f64,
+                        cores: (c1 - c0) / ((t1 - t0) as f64 * 1e-9),
+                        frames: self.cpu_frames,
+                        steady_ms_per_frame: steady
+                            .map(|(_, c)| (c1 - c) * 1e3 / self.steady_frames as f64),
+                        steady_cores: steady
+                            .map(|(t, c)| (c1 - c) / (t1.saturating_sub(t).max(1) as f64 * 1e-9)),
+                        steady_frames: self.steady_frames,
+                    })
+                }
+                _ => None,
+            },
         }
     }
+}
+
+/// CPU time of this process so far, user + system, all threads (seconds; 0 if unavailable).
+pub fn process_cpu_s() -> f64 {
+    use nix::sys::resource::{UsageWho, getrusage};
+    let Ok(u) = getrusage(UsageWho::RUSAGE_SELF) else {
+        return 0.0;
+    };
+    let s = |t: nix::sys::time::TimeVal| t.tv_sec() as f64 + t.tv_usec() as f64 * 1e-6;
+    s(u.user_time()) + s(u.system_time())
 }
 
 /// Resident set size of this process (Linux `/proc/self/status`).

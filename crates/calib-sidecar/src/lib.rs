@@ -1,6 +1,7 @@
 //! The sidecar's processes and what they share: configuration files, the persisted state, pairing,
 //! latency accounting. The binaries in `src/bin` compose these with `calib-core` and `calib-ipc`.
 
+pub mod budget;
 pub mod camera_info;
 pub mod config;
 pub mod latency;

@@ -26,17 +26,18 @@ use std::time::Duration;
 use anyhow::{Context, Result, bail};
 use calib_core::geometry::{pose_from_row_major, pose_to_row_major};
 use calib_core::{CalibrationState, Estimator, EstimatorConfig, ImageView, PixelFormat, Pose};
-use calib_core::{ImageStats, Prepared, ScanView, UpdateError};
+use calib_core::{ImageStats, LocalMapStatus, Prepared, ScanView, UpdateError};
 use calib_ipc::extrinsics::{ExtrinsicsPublisher, frame_name};
 use calib_ipc::sensors::{CameraSample, FrameSubscribers, ScanSample, SensorListeners, drain};
 use calib_ipc::services::Opener;
 use calib_ipc::{Prefix, now_ns, validate};
 use calib_msgs::{ALGORITHM_VERSION, CameraInfo, Extrinsics, PIXEL_GRAY8, SCHEMA_VERSION, state};
+use calib_sidecar::budget::{CpuBudget, Work as Budgeted};
 use calib_sidecar::camera_info::camera_of;
 use calib_sidecar::config::{
     DaemonConfig, read_config, read_initial_extrinsic, rig_defaults, rig_file_defaults,
 };
-use calib_sidecar::latency::{Counters, Latency, StageTimes};
+use calib_sidecar::latency::{Counters, Latency, StageTimes, process_cpu_s};
 use calib_sidecar::pairing::{Inbox, Paired, Pairer, Stamped, Work};
 use calib_sidecar::shedding::Shedder;
 use calib_sidecar::state::{
@@ -76,8 +77,13 @@ struct Args {
     /// Ignore the persisted state and start from --initial-extrinsic.
     #[arg(long)]
     reset: bool,
-    /// TOML tunables: a `[daemon]` table (pair_tolerance_ms, input_timeout_ms, update_deadline_ms,
-    /// parent_frame, child_frame) and an `[estimator]` table (the keys of calib-eval --set).
+    /// TOML tunables (crates/calib-sidecar/daemon.example.toml): a `[daemon]` table
+    /// (pair_tolerance_ms, input_timeout_ms, update_deadline_ms, parent_frame, child_frame,
+    /// cpu_budget) and an `[estimator]` table (the keys of calib-eval --set). `cpu_budget` (cores,
+    /// default 0.15): while the verdict says calibrated, every scan gets the LiDAR odometry (a
+    /// mount that jumps is corrected on its own frame and brings back full rate), and the image
+    /// stage and search run on as many frames as the budget pays for, at least every 2 s; a slow
+    /// drift is therefore corrected later than at full rate. 0: every frame in full.
     #[arg(long)]
     config: Option<PathBuf>,
     /// Write per-stage latency percentiles and counters as JSON here on exit.
@@ -710,6 +716,35 @@ fn image_ahead(
     })
 }
 
+/// A frame the budget does not judge: the LiDAR stage with line points ([`Budgeted::Lines`]) or
+/// the odometry alone. `Some` when the odometry saw the mount jump: the frame's LiDAR stage,
+/// complete, for the image and search to follow.
+fn lidar_only(
+    e: &mut Estimator,
+    scan: &ScanSample,
+    work: Budgeted,
+) -> Result<Option<(calib_core::LidarStats, LocalMapStatus)>, UpdateError> {
+    let jumped = |s: &LocalMapStatus| matches!(s, LocalMapStatus::Registered { jump: Some(_), .. });
+    let view = scan_view(scan);
+    if work == Budgeted::Lines {
+        let (lidar, status) = e.prepare_lidar(&view, scan_stamp_s(scan))?;
+        return Ok(jumped(&status).then_some((lidar, status)));
+    }
+    let status = e.prepare_odometry(&view, scan_stamp_s(scan))?;
+    Ok(jumped(&status).then(|| e.prepare_lines(&view, status)))
+}
+
+/// A frame the budget ran through the LiDAR stage only: the held extrinsic, its state and
+/// confidence as they were, for this frame's sequence numbers; the odometry saw no jump, so the
+/// verdict is calibrated.
+fn hold(out: &mut Outgoing, ch: &calib_msgs::CameraFrameHeader, sh: &calib_msgs::LidarScanHeader) {
+    let m = &mut out.msg;
+    m.camera_sequence = ch.sequence;
+    m.lidar_sequence = sh.sequence;
+    m.source_publish_stamp_ns = sh.publish_stamp_ns;
+    m.miscalibrated = 0;
+}
+
 /// A frame whose image stage ran ahead: its scan's LiDAR stage, and the two together.
 fn with_lidar(
     e: &mut Estimator,
@@ -741,6 +776,7 @@ fn worker_loop(
     let mut out = Outgoing::new(&ctx, &ctx.initial);
     let mut accepted = ctx.accepted_before;
     let mut window: std::collections::VecDeque<u64> = std::collections::VecDeque::new();
+    let mut budget = CpuBudget::new(ctx.dcfg.cpu_budget, ctx.ecfg.local_map_scans);
     // Late joiners get the starting extrinsic before any frame arrives.
     out.publish(&ctx.publisher, counters);
     loop {
@@ -748,6 +784,7 @@ fn worker_loop(
             Some(w) => w,
             None => inbox.take(Duration::from_millis(200)),
         };
+        budget.charge(now_ns(), process_cpu_s());
         let pair = match work {
             Work::Stop => {
                 pairer.clear_scan();
@@ -793,6 +830,7 @@ fn worker_loop(
         let Some(e) = est.as_mut() else {
             continue;
         };
+        let cpu_start = process_cpu_s();
         let (camera, scan_sample, t_start, image_done, prepared) = match pair {
             Some((camera, scan)) => {
                 let t_start = now_ns();
@@ -810,11 +848,39 @@ fn worker_loop(
                 }
                 let _span =
                     tracing::debug_span!("features", seq = scan.user_header().sequence).entered();
-                let prepared = match early {
-                    Some(a) => with_lidar(e, &scan, a.stats).inspect(|_| {
+                let planned = budget.plan();
+                let prepared = match (early, planned) {
+                    (Some(a), _) => with_lidar(e, &scan, a.stats).inspect(|_| {
                         bump(counters, |c| c.images_prepared_ahead += 1);
                     }),
-                    None => e.prepare(&image_view(&camera), &scan_view(&scan), scan_stamp_s(&scan)),
+                    (None, Budgeted::Full) => {
+                        e.prepare(&image_view(&camera), &scan_view(&scan), scan_stamp_s(&scan))
+                    }
+                    (None, work) => match lidar_only(e, &scan, work) {
+                        Ok(Some((lidar, local_map))) => {
+                            // The odometry saw the mount move: this frame is judged with its
+                            // image after all, and every frame after until the verdict settles.
+                            budget.alarm();
+                            e.prepare_image(&image_view(&camera)).map(|image| Prepared {
+                                image,
+                                lidar,
+                                local_map,
+                            })
+                        }
+                        Ok(None) => {
+                            let (ch, sh) = (*camera.user_header(), *scan.user_header());
+                            lead_ns = sh.publish_stamp_ns.saturating_sub(ch.publish_stamp_ns);
+                            hold(&mut out, &ch, &sh);
+                            out.publish(&ctx.publisher, counters);
+                            bump(counters, |c| {
+                                c.frames_lidar_only += 1;
+                                c.frames_odometry_only += u64::from(work == Budgeted::Odometry);
+                            });
+                            latency.record_cpu(now_ns(), process_cpu_s(), budget.steady());
+                            continue;
+                        }
+                        Err(err) => Err(err),
+                    },
                 };
                 (camera, scan, t_start, image_done, prepared)
             }
@@ -825,7 +891,12 @@ fn worker_loop(
                 let fresh = pairer
                     .newest_camera()
                     .is_some_and(|Cam(c)| ahead.as_ref().is_none_or(|a| a.camera != camera_key(c)));
-                if !fresh || lead_ns < AHEAD_MIN_LEAD_NS || inbox.has_scan() {
+                // Nor when the budget will not pay for this frame's image stage.
+                if !fresh
+                    || lead_ns < AHEAD_MIN_LEAD_NS
+                    || inbox.has_scan()
+                    || !budget.next_is_full()
+                {
                     continue;
                 }
                 let Some(cam) = pairer.take_newest_camera() else {
@@ -921,6 +992,19 @@ fn worker_loop(
             out.publish(&ctx.publisher, counters);
         }
         let t_pub = now_ns();
+        let cpu_now = process_cpu_s();
+        // A window that prefers another extrinsic in every frame brings back every frame too:
+        // on the budget's sparse frames alone, a slow drift went uncorrected (72 s at 0.1° per
+        // 10 s: 0.7° off at the end).
+        budget.full_frame(
+            cpu_now - cpu_start,
+            matches!(
+                rep.state,
+                CalibrationState::Monitoring | CalibrationState::Converged
+            ) && !rep.miscalibrated
+                && !rep.window_disagrees,
+        );
+        latency.record_cpu(t_pub, cpu_now, budget.steady());
         // Release the shared-memory samples before the (slow) state write.
         drop((camera, scan_sample));
         let us = |a: u64, b: u64| b.saturating_sub(a) / 1000;
