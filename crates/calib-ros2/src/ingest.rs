@@ -121,22 +121,14 @@ impl Ingest {
             calib_core::PixelFormat::Gray8 => PIXEL_GRAY8,
             calib_core::PixelFormat::Rgb8 => PIXEL_RGB8,
         };
-        let mut bad = None;
+        // `pixel_format` checked the message holds the image; the loan has its size.
         let h = self
             .producer
             .publish_image_with(m.width, m.height, fmt, stamp, |buf| {
-                // Checked by pixel_format above; kept as an error rather than a panic.
-                if let Err(e) = m.write_pixels(buf) {
-                    bad = Some(e.clone());
-                    return Err(PublishError::Png(e.0));
-                }
-                Ok(())
-            });
-        if let Some(e) = bad {
-            return Err(IngestError::Malformed(e));
-        }
+                m.write_pixels(buf).map_err(|e| PublishError::Png(e.0))
+            })?;
         self.counters.images_published += 1;
-        Ok(h?)
+        Ok(h)
     }
 
     /// A JPEG or PNG: decoded, then copied into the loan (the decoder needs its own buffer).
