@@ -62,6 +62,7 @@ fn os(s: &str) -> &std::ffi::OsStr {
 
 #[test]
 fn a_bag_written_by_rosbags_gives_the_kitti_folder_estimates_frame_by_frame() {
+    let _serial = serial();
     let dir = scratch("rosbags");
     let bag = dir.join("bag");
     let drive = kitti_drive();
@@ -96,6 +97,7 @@ fn a_bag_written_by_rosbags_gives_the_kitti_folder_estimates_frame_by_frame() {
 
 #[test]
 fn kitti_to_bag_writes_a_bag_rosbags_reads_and_the_evaluator_replays() {
+    let _serial = serial();
     let dir = scratch("ours");
     let bag = dir.join("drive13");
     let drive = kitti_drive();
@@ -164,7 +166,8 @@ fn domain(k: u32) -> String {
     ((std::process::id() % 110) * 2 + k + 1).to_string()
 }
 
-/// One DDS test at a time: each starts a daemon, the bridge and a Cyclone DDS process.
+/// One test at a time: the DDS ones start a daemon, the bridge and a Cyclone DDS process, and an
+/// evaluator beside them would take the cores their UDP samples need.
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn serial() -> std::sync::MutexGuard<'static, ()> {
@@ -244,7 +247,13 @@ fn cyclone_dds_sensor_messages_reach_the_daemon_through_the_bridge_and_bad_ones_
         "calib-ros2",
         "ros2-bridge",
         "bridge.log",
-        &["--latency-report", report.to_str().expect("utf-8")],
+        // Reliable, so that a sample the loaded machine loses on loopback is sent again and every
+        // frame can be counted (the default, best effort, is what a driver's stream gets).
+        &[
+            "--reliable-sensors",
+            "--latency-report",
+            report.to_str().expect("utf-8"),
+        ],
         &env,
     );
     let (mut listener, jsonl) = scene.listener("channel", &[]);
