@@ -27,22 +27,8 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
     about = "Offline evaluation of the line-based LiDAR-camera calibrator under simulated drift"
 )]
 struct Args {
-    /// KITTI raw drive folder (the `*_sync` folder or one above it).
-    #[arg(long, conflicts_with_all = ["synthetic", "frames_dir"])]
-    kitti_raw: Option<PathBuf>,
-    /// A folder of frames: NAME.{png,jpg} + NAME.{pcd,bin} paired by name, sorted by name, optional
-    /// timestamps.txt (else 10 Hz). Needs --rig.
-    #[arg(long, requires = "rig", conflicts_with = "synthetic")]
-    frames_dir: Option<PathBuf>,
-    /// The rig of --frames-dir: rig.json, an OpenCalib calib.txt, or a folder with OpenCalib's
-    /// *-intrinsic.json and *-extrinsic.json. Its T_cam_lidar is the truth before the drift.
-    #[arg(long, requires = "frames_dir")]
-    rig: Option<PathBuf>,
     #[command(flatten)]
-    bag: calib_datasets::cli::BagArgs,
-    /// Seed of the synthetic street world.
-    #[arg(long)]
-    synthetic: Option<u64>,
+    source: calib_datasets::cli::SourceArgs,
     /// Drift schedule (DRIFT.json). Without it (and without --paper-drift) nothing drifts.
     #[arg(long, conflicts_with = "paper_drift")]
     drift: Option<PathBuf>,
@@ -109,25 +95,13 @@ fn main() {
 }
 
 fn run(args: Args) -> Result<()> {
-    let sources = [
-        args.kitti_raw.is_some(),
-        args.synthetic.is_some(),
-        args.frames_dir.is_some(),
-        args.bag.mcap.is_some(),
-    ];
-    if sources.iter().filter(|&&s| s).count() != 1 {
+    if args.source.count() != 1 {
         bail!(
             "give exactly one of --kitti-raw DRIVE_DIR, --synthetic SEED, --rig RIG --frames-dir DIR \
              or --mcap BAG --initial-extrinsic FILE"
         );
     }
-    let (source, range) = FrameSource::select(
-        args.kitti_raw.as_deref(),
-        args.rig.as_deref().zip(args.frames_dir.as_deref()),
-        args.bag.input(),
-        args.synthetic.unwrap_or(1),
-        args.frames.as_deref(),
-    )?;
+    let (source, range) = args.source.select(args.frames.as_deref())?;
     if let FrameSource::Bag { bag, .. } = &source
         && bag.unpaired_clouds > 0
     {

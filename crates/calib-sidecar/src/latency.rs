@@ -101,6 +101,19 @@ pub struct Percentiles {
     pub max_ms: f64,
 }
 
+impl Percentiles {
+    /// Of a histogram of microseconds.
+    pub fn of(h: &Histogram<u64>) -> Self {
+        Percentiles {
+            count: h.len(),
+            p50_ms: h.value_at_quantile(0.5) as f64 / 1e3,
+            p90_ms: h.value_at_quantile(0.9) as f64 / 1e3,
+            p99_ms: h.value_at_quantile(0.99) as f64 / 1e3,
+            max_ms: h.max() as f64 / 1e3,
+        }
+    }
+}
+
 #[derive(Serialize)]
 pub struct LatencyReport {
     /// LiDAR publish → extrinsics publish.
@@ -124,8 +137,8 @@ pub struct LatencyReport {
     pub cpu: Option<CpuReport>,
 }
 
-fn histogram() -> Histogram<u64> {
-    // 1 µs .. 100 s at 3 significant digits; sized once here.
+/// A latency histogram in microseconds: 1 µs .. 100 s at 3 significant digits, sized once here.
+pub fn histogram() -> Histogram<u64> {
     Histogram::new_with_bounds(1, 100_000_000, 3).expect("constant histogram bounds are valid")
 }
 
@@ -197,13 +210,7 @@ impl Latency {
     }
 
     pub fn report(&self, counters: Counters) -> LatencyReport {
-        let p = |h: &Histogram<u64>| Percentiles {
-            count: h.len(),
-            p50_ms: h.value_at_quantile(0.5) as f64 / 1e3,
-            p90_ms: h.value_at_quantile(0.9) as f64 / 1e3,
-            p99_ms: h.value_at_quantile(0.99) as f64 / 1e3,
-            max_ms: h.max() as f64 / 1e3,
-        };
+        let p = Percentiles::of;
         LatencyReport {
             update: p(&self.total),
             wait: p(&self.wait),

@@ -21,6 +21,7 @@ use calib_ipc::services::Opener;
 use calib_msgs::Extrinsics;
 use calib_ros2::ingest::{Ingest, IngestError};
 use calib_ros2::msgs::{BridgeCounters, DiagnosticArray, TFMessage, diagnostics_of, tf_of};
+use calib_sidecar::latency::{Percentiles, histogram};
 use clap::Parser;
 use hdrhistogram::Histogram;
 use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token};
@@ -144,19 +145,6 @@ struct Latencies {
     cloud: Histogram<u64>,
     image_work: Histogram<u64>,
     cloud_work: Histogram<u64>,
-}
-
-fn histogram() -> Histogram<u64> {
-    // 1 µs .. 60 s at 3 significant digits: allocated once here.
-    Histogram::new_with_bounds(1, 60_000_000, 3).unwrap_or_else(|_| Histogram::new(3).expect("hdr"))
-}
-
-fn percentiles(h: &Histogram<u64>) -> serde_json::Value {
-    let ms = |q: f64| h.value_at_quantile(q) as f64 / 1e3;
-    serde_json::json!({
-        "count": h.len(),
-        "p50_ms": ms(0.5), "p90_ms": ms(0.9), "p99_ms": ms(0.99), "max_ms": h.max() as f64 / 1e3,
-    })
 }
 
 fn now_ros_ns() -> i64 {
@@ -307,8 +295,8 @@ fn record<H>(
     match r {
         Ok(None) => false,
         Ok(Some((Ok(_), info, taken))) => {
-            let _ = work.record((taken.elapsed().as_micros() as u64).max(1));
-            let _ = total.record(since_arrival_us(&info, taken).max(1));
+            work.saturating_record((taken.elapsed().as_micros() as u64).max(1));
+            total.saturating_record(since_arrival_us(&info, taken).max(1));
             true
         }
         Ok(Some((Err(e @ IngestError::Publish(_)), _, _))) => {
@@ -495,12 +483,12 @@ fn run(args: Args) -> Result<()> {
     if let Some(p) = &args.latency_report {
         let report = serde_json::json!({
             "dds_arrival_to_shim_publish": {
-                "image": percentiles(&lat.image),
-                "cloud": percentiles(&lat.cloud),
+                "image": Percentiles::of(&lat.image),
+                "cloud": Percentiles::of(&lat.cloud),
             },
             "taken_to_shim_publish": {
-                "image": percentiles(&lat.image_work),
-                "cloud": percentiles(&lat.cloud_work),
+                "image": Percentiles::of(&lat.image_work),
+                "cloud": Percentiles::of(&lat.cloud_work),
             },
             "counters": counters,
         });

@@ -24,22 +24,10 @@ use clap::Parser;
     about = "Replay KITTI raw (or the synthetic street) into iceoryx2 shared memory"
 )]
 struct Args {
-    /// KITTI raw drive folder (the `*_sync` folder or one above it).
-    #[arg(long, conflicts_with_all = ["synthetic", "frames_dir"])]
-    kitti_raw: Option<PathBuf>,
-    /// A folder of frames (NAME.{png,jpg} + NAME.{pcd,bin}, sorted by name, optional timestamps.txt).
-    /// Needs --rig; the camera info carries the rig's camera model.
-    #[arg(long, requires = "rig", conflicts_with = "synthetic")]
-    frames_dir: Option<PathBuf>,
-    /// The rig of --frames-dir (rig.json, an OpenCalib calib.txt or intrinsic/extrinsic folder).
-    #[arg(long, requires = "frames_dir")]
-    rig: Option<PathBuf>,
-    /// A bag is replayed at --rate (`recorded`: its stamps), with the bag's camera info.
+    /// The frames: a KITTI drive, a folder with its rig (the camera info carries the rig's lens
+    /// model), a bag replayed with its own camera info, or the synthetic street (the default).
     #[command(flatten)]
-    bag: calib_datasets::cli::BagArgs,
-    /// Seed of the synthetic street world (the default source, seed 1, when no --kitti-raw is given).
-    #[arg(long)]
-    synthetic: Option<u64>,
+    source: calib_datasets::cli::SourceArgs,
     /// DRIFT.json (the calib-eval format): from each event's frame on, LiDAR points move as if the
     /// mount had moved by D.
     #[arg(long, conflicts_with = "paper_drift")]
@@ -140,13 +128,7 @@ fn run(args: Args) -> Result<()> {
     if args.keep_rings == 0 {
         bail!("--keep-rings must be at least 1");
     }
-    let (source, range) = FrameSource::select(
-        args.kitti_raw.as_deref(),
-        args.rig.as_deref().zip(args.frames_dir.as_deref()),
-        args.bag.input(),
-        args.synthetic.unwrap_or(1),
-        args.frames.as_deref(),
-    )?;
+    let (source, range) = args.source.select(args.frames.as_deref())?;
     let total = range.len() * args.loops;
     let drift = Drift::select(args.drift.as_deref(), args.paper_drift, total as u64)?;
     let k = source.intrinsics();
