@@ -3,7 +3,9 @@
 use nalgebra::Matrix6;
 
 use crate::camera::Camera;
-use crate::geometry::{Delta, Intrinsics, Pose, Projection, perturb, pose_delta};
+pub use crate::decide::jump::shifted_by_jump;
+use crate::decide::{self, Evidence, jump, refinement, window};
+use crate::geometry::{Intrinsics, Pose, Projection};
 use crate::image_features::{
     ImageError, ImageFeatures, ImageStats, ImageView, ScoreMap, ScoreMaps,
 };
@@ -12,7 +14,7 @@ use crate::local_map::LocalMap;
 pub use crate::local_map::{LocalMapStatus, MountJump, ResetReason};
 use crate::persistence::Persistence;
 use crate::score::{Stage, WindowFrame};
-use crate::search::{Bounds, Neighbourhood, SearchOutcome, Searcher, Steps};
+use crate::search::{Bounds, Neighbourhood, Searcher};
 use crate::translation::TranslationProfile;
 
 pub use crate::config::{EstimatorConfig, SetError, UnknownKey};
@@ -247,30 +249,7 @@ pub struct Estimator {
     /// newest frame, less `ROW_MARGIN_PX` (0 until a frame has been seen).
     row_start: usize,
     /// The next frame's refinement climb, run ahead of it by [`Estimator::refine_ahead`].
-    ahead: Option<RefineAhead>,
-}
-
-/// A refinement climb run before its frame came, with what it was run on: it stands in for the
-/// climb the frame's search would run only when that search would run it on the same frames from
-/// the same extrinsic.
-#[derive(Clone, Copy)]
-struct RefineAhead {
-    start: Pose,
-    ids: [u64; MAX_KEPT],
-    frames: usize,
-    outcome: SearchOutcome,
-}
-
-impl RefineAhead {
-    fn matches(&self, start: &Pose, frames: &[&WindowFrame]) -> bool {
-        self.start == *start
-            && self.frames == frames.len()
-            && self
-                .ids
-                .iter()
-                .zip(frames)
-                .all(|(&id, f)| id == f.id && id != 0)
-    }
+    ahead: Option<refinement::Ahead>,
 }
 
 /// Rows kept above the highest line point seen: covers a few degrees of pitch change between frames.
@@ -568,7 +547,6 @@ impl Estimator {
             }
         };
         let spare = self.spare;
-        let before_update = self.accepted;
         self.select_points(spare);
         self.row_start = self.highest_row(spare);
         let frame = &mut self.frames[spare];
@@ -605,35 +583,11 @@ impl Estimator {
         self.kept_recent |= 1;
         // A jump told late counts the kept frames among its scans; it is dropped when a shift was
         // published on one of them (one that may have taken the mount's move in already).
-        let odometry_jump = odometry_jump.and_then(|j| {
-            let among = u32::MAX >> (32 - j.scans.clamp(1, 32) as u32);
-            (self.shifted_recent & among == 0).then_some(MountJump {
-                scans: (self.kept_recent & among).count_ones() as usize,
-                ..j
-            })
-        });
+        let odometry_jump =
+            odometry_jump.and_then(|j| jump::among_kept(j, self.kept_recent, self.shifted_recent));
         // Past the frames that never enter the window: a climb run ahead stays for the next frame.
         let ahead = self.ahead.take();
-        // Push: the spare becomes the newest frame; the evicted oldest becomes the spare.
-        if self.order.len() == self.cfg.kept_frames() {
-            self.spare = self.order.remove(0);
-        } else {
-            self.spare = (0..self.frames.len())
-                .find(|i| *i != spare && !self.order.contains(i))
-                .unwrap_or(spare);
-        }
-        self.order.push(spare);
-        self.pass_coarse_maps();
-        if self.epoch > 0 {
-            self.epoch = (self.epoch + 1).min(self.order.len());
-        }
-        self.mount_frames = (self.mount_frames + 1).min(self.order.len());
-        // The window restarts at a mount shift the newest frame detected: frames from before it saw
-        // the old mount and are no evidence about the new one.
-        let mut n = self.order.len().min(self.cfg.window.max(1));
-        if self.epoch > 0 {
-            n = n.min(self.epoch);
-        }
+        let n = self.push(spare);
         report.window_len = n;
 
         let mut kept: [&WindowFrame; MAX_KEPT] = [&self.frames[spare]; MAX_KEPT];
@@ -647,24 +601,22 @@ impl Estimator {
         let kept = &kept[..m];
         let window = &kept[m - n..];
         let k = self.k;
-        let alpha = self.cfg.alpha;
 
         let before = self.searcher.neighbourhood(
             window,
             &k,
             &self.accepted,
             self.stage,
-            alpha,
+            self.cfg.alpha,
             self.cfg.detection_steps,
         );
         report.confidence_before = before.fraction_lower;
 
+        // The window's proposal: the coarse climb on the wide map every frame (it keeps a sudden
+        // mount shift of a degree within reach of the fine stage), then, once enough points sit
+        // near lines, the fine 6-DoF climb on the thin map from there.
         let bounds = self.bounds();
-        // Coarse climb on the wide map (its steps' translation part is zero: rotation only, where the
-        // wide map has no translation resolution anyway), then, once enough points sit near lines,
-        // the fine 6-DoF climb on the thin map from there. Running the coarse climb every frame keeps
-        // a sudden mount shift of a degree within reach of the fine stage.
-        let coarse = coarse_search(&mut self.searcher, &self.cfg, window, &k, &bounds);
+        let coarse = decide::coarse_search(&mut self.searcher, &self.cfg, window, &k, &bounds);
         // Coarse ↔ fine on the grey-area share of the newest frame at the coarse result: the share of
         // its points within `grey_radius_px` of an image line (from the newest image's distance
         // transform), with hysteresis.
@@ -680,295 +632,87 @@ impl Estimator {
             Stage::Fine if grey < self.cfg.grey_stay_fine => Stage::Coarse,
             s => s,
         };
-        let stage = self.stage;
-        report.stage = stage;
-        let outcome = if stage == Stage::Fine {
-            fine_search(&mut self.searcher, &self.cfg, window, &k, &coarse, &bounds)
-        } else {
-            coarse
+        report.stage = self.stage;
+        let ev = Evidence {
+            cfg: &self.cfg,
+            k,
+            kept,
+            n,
+            stage: self.stage,
+            bounds,
+            epoch: self.epoch,
+            mount_frames: self.mount_frames,
         };
-        report.moves = outcome.moves;
-        report.evaluations = outcome.evaluations + 2 * crate::search::NEIGHBOURS;
+        let climbed = match ev.stage {
+            Stage::Fine => window::propose_fine(&mut self.searcher, &ev, &coarse),
+            Stage::Coarse => coarse,
+        };
+        report.moves = climbed.moves;
+        report.evaluations = climbed.evaluations + 2 * crate::search::NEIGHBOURS;
 
-        let mut published: Neighbourhood = before;
-        let mut window_optimum = None;
-        if outcome.moves > 0 {
-            // Better in every frame of the window, each by more than `gate_z_frame` standard errors of
-            // its own per-point differences (clutter that one frame happens to prefer does not pass),
-            // and by more than `gate_z` standard errors over the window's frames together (the frames
-            // are independent evidence; asking each one alone for the whole margin rejects a right
-            // correction that every frame supports).
-            let (z, z_frame, z_trans) = (
-                self.cfg.gate_z,
-                self.cfg.gate_z_frame,
-                self.cfg.gate_z_translation,
-            );
-            let full = window.len() >= self.cfg.window.max(1);
-            let beats_by = |a: &Pose, b: &Pose, z_frame: f64| {
-                let (each, total, se) = window_gain(window, &k, a, b, stage, alpha, z_frame);
-                full && each && total > z * se
-            };
-            // The translation part must earn its place on its own: against the same rotation with the
-            // old translation, which itself must beat the old extrinsic. Translation is weakly
-            // observable from image lines; without the first test a rotation correction carries a
-            // translation walk along with it, and without the second a rotation the data does not
-            // support is "repaired" by a translation along the degenerate direction (pitch against
-            // vertical translation), walking centimetres when nothing moved.
-            let d = pose_delta(&(outcome.pose * self.accepted.inverse()));
-            let rotation_only =
-                perturb(&self.accepted, &Delta::new(d[0], d[1], d[2], 0.0, 0.0, 0.0));
-            let rotation_moves = d.fixed_rows::<3>(0).norm() > 0.0;
-            let translation_earned = || {
-                beats_by(&outcome.pose, &rotation_only, z_trans)
-                    && (!rotation_moves || beats_by(&rotation_only, &self.accepted, z_frame))
-            };
-            let candidate = if d.fixed_rows::<3>(3).norm() > 0.0 && !translation_earned() {
-                rotation_only
-            } else {
-                outcome.pose
-            };
-            let (each, _, _) = window_gain(
-                window,
-                &k,
-                &candidate,
-                &self.accepted,
-                stage,
-                alpha,
-                z_frame,
-            );
-            window_optimum = Some(candidate);
-            report.window_disagrees = full && each;
-            // On the wide map the climb starts from a grid of `coarse_grid_step_deg`: optima closer
-            // than one grid step are one basin (a correction found 0.4° apart on consecutive
-            // windows, one coarse step, on the development drive's first frames).
-            let tol_deg = match stage {
-                Stage::Coarse => self.cfg.persist_tol_deg.max(self.cfg.coarse_grid_step_deg),
-                Stage::Fine => self.cfg.persist_tol_deg,
-            };
-            let persists = || {
-                self.persistence.agrees(
-                    &candidate,
-                    self.cfg.window,
-                    self.cfg.persist_windows,
-                    tol_deg.to_radians(),
-                )
-            };
-            // The disjoint windows that found it are its evidence together: the candidate against
-            // the published extrinsic over all their frames, each frame counted once.
-            // Only the window's frames hold wide maps: on the coarse stage the window is all there is.
-            let span = match stage {
-                Stage::Coarse => n,
-                Stage::Fine => (self.cfg.window * self.cfg.persist_windows.max(1)).min(m),
-            };
-            let persisted = || {
-                if !persists() {
-                    return false;
-                }
-                let (_, total, se) = window_gain(
-                    &kept[m - span..],
-                    &k,
-                    &candidate,
-                    &self.accepted,
-                    stage,
-                    alpha,
-                    0.0,
-                );
-                total > z * se
-            };
-            let pooled = full && each && persisted();
-            // The kept frames the odometry carried across its last jump saw the same mount (turned
-            // by the jump): a correction of what was wrong all along is not one they object to.
-            // Only those: frames from before the last change that were not carried may have seen
-            // a mount that moved where the odometry could not see it (a camera-side shift), and
-            // the frames since the change are the window's own evidence.
-            let same_mount = self.mount_frames.min(m);
-            let since_change = if self.epoch > 0 {
-                self.epoch.min(m).max(n)
-            } else {
-                same_mount.max(n)
-            };
-            let older = &kept[m - same_mount.max(since_change)..m - since_change];
-            // Scored only for a correction that passed the rest of the gate.
-            let objected = || {
-                objected_by(
-                    older,
-                    &k,
-                    &candidate,
-                    &self.accepted,
-                    stage,
-                    alpha,
-                    self.cfg.window_z_older,
-                )
-            };
-            if pooled && !objected() {
-                let after = self.searcher.neighbourhood(
-                    window,
-                    &k,
-                    &candidate,
-                    stage,
-                    alpha,
-                    self.cfg.detection_steps,
-                );
-                if after.fraction_lower >= self.cfg.accept_fc {
-                    self.accepted = candidate;
-                    report.update = Some(UpdateSource::Window);
-                    self.image_corrected = true;
-                    published = after;
-                    self.epoch = window.len();
-                    self.mount_frames = window.len();
-                }
-            }
-        }
+        // The paths in order; the first verdict is published.
+        let gate = window::decide(&mut self.searcher, &ev, &climbed, &self.persistence);
+        report.window_disagrees = gate.disagrees;
         // An unconfirmed jump is retried only while nothing else changed the extrinsic.
-        let pending_jump = self.pending_jump.take().filter(|_| report.update.is_none());
-        // The mount's move the odometry saw, in the camera frame, when the image confirms it, and
-        // the newest frames that saw the new mount: the older frames are carried by it once the
-        // borrows of this search end.
+        let pending = self.pending_jump.take();
+        let verdict = gate.verdict.or_else(|| {
+            let j = jump::decide(&mut self.searcher, &ev, odometry_jump, pending);
+            self.pending_jump = j.pending;
+            j.verdict
+        });
+        let verdict = verdict.or_else(|| {
+            let r = refinement::decide(&mut self.searcher, &ev, self.image_corrected, ahead);
+            report.climbed_ahead = r.climbed_ahead;
+            r.verdict
+        });
+        let mut published = before;
+        // The mount's move the odometry saw, in the camera frame, and the newest frames that saw
+        // the new mount: the older frames are carried by it once the borrows of this search end.
         let mut carry: Option<(Pose, usize)> = None;
-        if report.update.is_none() && self.cfg.step_z > 0.0 && n > 1 {
-            // The jump and the kept frames since it, this one included.
-            let (jump, since) = match (odometry_jump, pending_jump) {
-                (Some(j), _) => (Some((j.pose, j.trusted)), j.scans.min(m)),
-                (None, Some((j, c))) if c < m => (Some((j, true)), c + 1),
-                _ => (None, 1),
-            };
-            let proposed = jump.map(|(j, trusted)| Proposal {
-                pose: shifted_by_jump(&self.accepted, &j),
-                rival: (!trusted).then(|| shifted_by_jump(&self.accepted, &j.inverse())),
-            });
-            // As many frames from before the jump as the window has older frames on the jump's own.
-            let older = &kept[(m - since).saturating_sub(n - 1)..m - since];
-            let hinted = proposed.and_then(|p| {
-                hinted_shift(
-                    &mut self.searcher,
-                    &self.cfg,
-                    &kept[m - since..],
-                    older,
-                    &k,
-                    &p,
-                    &bounds,
-                )
-            });
-            // An untrusted jump is not retried: the next motion tells whether it was one.
-            if let (Some((j, true)), None) = (jump, hinted)
-                && since <= self.cfg.odometry_defer_frames
-            {
-                self.pending_jump = Some((j, since));
-            }
-            // The odometry's proposal on the frames since the jump, else the newest frame alone
-            // against the window's older ones.
-            let (frames, found) = match hinted {
-                Some(p) => (since, Some((p, UpdateSource::OdometryJump))),
-                None => (
-                    1,
-                    step_search(
-                        &mut self.searcher,
-                        &self.cfg,
-                        &kept[m - 1..],
-                        &window[..n - 1],
-                        &k,
-                        &Bounds {
-                            max_update_rot: self.cfg.step_max_deg.to_radians(),
-                            ..bounds
-                        },
-                    )
-                    .map(|p| (p, UpdateSource::NewestFrame)),
-                ),
-            };
-            let newest = &kept[m - frames..];
-            if let Some((shifted, source)) = found {
-                let after = self.searcher.neighbourhood(
-                    newest,
-                    &k,
-                    &shifted,
-                    stage,
-                    alpha,
-                    self.cfg.detection_steps,
-                );
-                match (source, proposed) {
-                    (UpdateSource::OdometryJump, Some(p)) if self.cfg.refine_across_jumps => {
-                        carry = Some((p.pose * self.accepted.inverse(), newest.len()));
-                    }
-                    _ => self.mount_frames = newest.len(),
+        if let Some(v) = &verdict {
+            self.accepted = v.pose;
+            report.update = Some(v.source);
+            published = v.neighbourhood;
+            // Until the image itself corrects, an odometry jump carries the initial extrinsic's
+            // error along (see `image_corrected`).
+            self.image_corrected |=
+                matches!(v.source, UpdateSource::Window | UpdateSource::NewestFrame);
+            if let Some(frames) = v.restarts {
+                self.epoch = frames;
+                match v.carry {
+                    Some(l) => carry = Some((l, frames)),
+                    None => self.mount_frames = frames,
                 }
-                self.accepted = shifted;
-                report.update = Some(source);
-                self.image_corrected |= source != UpdateSource::OdometryJump;
-                published = after;
-                self.pending_jump = None;
-                self.epoch = newest.len();
             }
         }
-        if report.update.is_none()
-            && let Some(span) = self.refine_span(self.epoch, self.mount_frames, m)
-        {
-            let long = &kept[m - span..];
-            let climbed = ahead
-                .filter(|a| a.matches(&self.accepted, &long[..span - 1]))
-                .map(|a| a.outcome);
-            report.climbed_ahead = climbed.is_some();
-            if let Some(refined) = refine(
-                &mut self.searcher,
-                &self.cfg,
-                long,
-                window,
-                &k,
-                &bounds,
-                climbed,
-            ) {
-                let after = self.searcher.neighbourhood(
-                    window,
-                    &k,
-                    &refined,
-                    stage,
-                    alpha,
-                    self.cfg.detection_steps,
-                );
-                self.accepted = refined;
-                report.update = Some(UpdateSource::Refinement);
-                published = after;
-            }
+        if let Some(v) = decide::translation::decide(
+            &ev,
+            &mut self.searcher,
+            &mut self.translation,
+            &self.accepted,
+            self.local.motion(),
+            fresh,
+            verdict.is_none(),
+        ) {
+            self.accepted = v.pose;
+            report.update = Some(v.source);
+            published = v.neighbourhood;
         }
-        if self.cfg.translation_frames > 0 {
-            // A rotation moves the translation with it (the changes are about the camera's centre);
-            // anything beyond that is a translation another path published, off the cells.
-            let r = self.accepted.rotation * before_update.rotation.inverse();
-            let moved = self.accepted.translation.vector - r * before_update.translation.vector;
-            if moved.norm() > 1e-6 {
-                self.translation.restart();
-            }
-            // The vehicle's displacement over the sweep, in the camera frame, where the time offset
-            // is not known (see `image_delay_known`); a sweep that moved less than one lattice step
-            // has no direction worth the name.
-            let d = self.accepted.rotation * self.local.motion().translation.vector;
-            let moved = (!self.cfg.lidar.image_delay_known
-                && d.norm() > self.cfg.translation_step_m)
-                .then(|| d / d.norm());
-            if fresh {
-                self.translation
-                    .observe(&self.frames[spare], &k, &self.accepted, alpha, moved);
-            }
-            if report.update.is_none()
-                && let Some(p) = self.translation.proposal(
-                    self.cfg.translation_min_frames,
-                    self.cfg.translation_min_move_m,
-                    self.cfg.translation_z,
-                )
-            {
-                let moved = self.translation.moved(&self.accepted, &p);
-                published = self.searcher.neighbourhood(
-                    window,
-                    &k,
-                    &moved,
-                    stage,
-                    alpha,
-                    self.cfg.detection_steps,
-                );
-                self.accepted = moved;
-                self.translation.accept(&p);
-                report.update = Some(UpdateSource::Translation);
-            }
-        }
+        self.conclude(&mut report, &published, carry, gate.optimum, fresh);
+        report
+    }
+
+    /// The verdict and state of a searched frame, and what the next frames keep of it: the
+    /// published neighbourhood, the window's optimum for the persistence test, the older frames
+    /// carried across a jump.
+    fn conclude(
+        &mut self,
+        report: &mut FrameReport,
+        published: &Neighbourhood,
+        carry: Option<(Pose, usize)>,
+        optimum: Option<Pose>,
+        fresh: bool,
+    ) {
         self.confidence = published.fraction_lower;
         self.covariance = published.covariance;
         report.miscalibrated = report.update.is_some() || self.pending_jump.is_some();
@@ -989,7 +733,7 @@ impl Estimator {
                 self.persistence.carry(&l);
                 self.persistence.record(None, fresh);
             }
-            None => self.persistence.record(window_optimum, fresh),
+            None => self.persistence.record(optimum, fresh),
         }
         report.extrinsic = self.accepted;
         report.confidence = self.confidence;
@@ -1003,21 +747,31 @@ impl Estimator {
         {
             self.shifted_recent |= 1;
         }
-        report
     }
 
-    /// How many of the `m` newest kept frames, the newest included, the refinement runs on, from
-    /// the counters `epoch` and `mount_frames` as a search has them after pushing its frame; `None`
-    /// when it does not run (no correction yet, or no frame besides the newest to climb on).
-    fn refine_span(&self, epoch: usize, mount_frames: usize, m: usize) -> Option<usize> {
-        let epoch = epoch.min(m);
-        // Without `refine_across_jumps`, every correction resets `mount_frames` with `epoch`.
-        let span = mount_frames.clamp(epoch, m);
-        (self.cfg.refine_frames > 0
-            && self.image_corrected
-            && epoch > 0
-            && span >= self.cfg.refine_min_frames.max(2))
-        .then_some(span)
+    /// Pushes the frame in slot `spare` as the newest kept frame (the evicted oldest becomes the
+    /// spare) and returns the score window's length.
+    fn push(&mut self, spare: usize) -> usize {
+        if self.order.len() == self.cfg.kept_frames() {
+            self.spare = self.order.remove(0);
+        } else {
+            self.spare = (0..self.frames.len())
+                .find(|i| *i != spare && !self.order.contains(i))
+                .unwrap_or(spare);
+        }
+        self.order.push(spare);
+        self.pass_coarse_maps();
+        if self.epoch > 0 {
+            self.epoch = (self.epoch + 1).min(self.order.len());
+        }
+        self.mount_frames = (self.mount_frames + 1).min(self.order.len());
+        // The window restarts at a mount shift the newest frame detected: frames from before it saw
+        // the old mount and are no evidence about the new one.
+        let mut n = self.order.len().min(self.cfg.window.max(1));
+        if self.epoch > 0 {
+            n = n.min(self.epoch);
+        }
+        n
     }
 
     /// Where a search starts and what it may not leave.
@@ -1047,7 +801,9 @@ impl Estimator {
             .min(self.cfg.kept_frames())
             .min(MAX_KEPT);
         let epoch = if self.epoch > 0 { self.epoch + 1 } else { 0 };
-        let Some(span) = self.refine_span(epoch, self.mount_frames + 1, m) else {
+        let mount_frames = self.mount_frames + 1;
+        let Some(span) = refinement::span(&self.cfg, self.image_corrected, epoch, mount_frames, m)
+        else {
             return;
         };
         let climb = span - 1;
@@ -1062,16 +818,16 @@ impl Estimator {
             *id = self.frames[i].id;
         }
         let bounds = self.bounds();
-        let outcome = refine_climb(
+        let outcome = refinement::climb(
             &mut self.searcher,
             &self.cfg,
-            &frames[..climb],
             &self.k,
+            &frames[..climb],
             &bounds,
             &bounds.start,
             self.cfg.fine_steps,
         );
-        self.ahead = Some(RefineAhead {
+        self.ahead = Some(refinement::Ahead {
             start: self.accepted,
             ids,
             frames: climb,
@@ -1178,37 +934,9 @@ impl Estimator {
     }
 }
 
-/// The fine stage's rotation-only climb on the thin map from `start`, with the rotation steps of
-/// `steps` down to the finest, within `budget` candidates.
-#[allow(clippy::too_many_arguments)]
-fn thin_rotation_climb(
-    searcher: &mut Searcher,
-    cfg: &EstimatorConfig,
-    frames: &[&WindowFrame],
-    k: &Intrinsics,
-    start: &Pose,
-    steps: Steps,
-    budget: usize,
-    bounds: &Bounds,
-) -> SearchOutcome {
-    let rotation = |s: Steps| Steps { trans: 0.0, ..s };
-    searcher.climb(
-        frames,
-        k,
-        start,
-        Stage::Fine,
-        cfg.alpha,
-        rotation(steps),
-        rotation(cfg.fine_min_steps),
-        cfg.max_moves,
-        budget,
-        bounds,
-    )
-}
-
 /// Frames the estimator keeps at most (the score window and the refinement window). Only the score
 /// window's keep wide maps (3.7 MB per frame at 1242×375), every kept frame its thin ones (3.7 MB).
-const MAX_KEPT: usize = 40;
+pub(crate) const MAX_KEPT: usize = 40;
 
 impl EstimatorConfig {
     /// Frames that may be scored on the wide maps: the score window's.
@@ -1222,418 +950,16 @@ impl EstimatorConfig {
     }
 }
 
-/// The refinement: a rotation-only climb on the thin map over the frames since the last accepted
-/// correction but the newest (`climbed`, when it was run ahead of the frame, see
-/// [`Estimator::refine_ahead`]), from the published extrinsic, then the finest steps over all of
-/// them; the result if it beats the published extrinsic by `refine_z` standard errors over those
-/// frames and in every frame of the window.
-fn refine(
-    searcher: &mut Searcher,
-    cfg: &EstimatorConfig,
-    long: &[&WindowFrame],
-    window: &[&WindowFrame],
-    k: &Intrinsics,
-    bounds: &Bounds,
-    climbed: Option<SearchOutcome>,
-) -> Option<Pose> {
-    let climbed = climbed.unwrap_or_else(|| {
-        refine_climb(
-            searcher,
-            cfg,
-            &long[..long.len() - 1],
-            k,
-            bounds,
-            &bounds.start,
-            cfg.fine_steps,
-        )
-    });
-    // The newest frame joins for the finest steps, from where the others' climb ended: its last
-    // pass scored those neighbours on them, so unless this moves it scores the newest frame alone.
-    let polished = refine_climb(
-        searcher,
-        cfg,
-        long,
-        k,
-        bounds,
-        &climbed.pose,
-        cfg.fine_min_steps,
-    );
-    if climbed.moves + polished.moves == 0 {
-        return None;
-    }
-    let (_, total, se) = window_gain(
-        long,
-        k,
-        &polished.pose,
-        &bounds.start,
-        Stage::Fine,
-        cfg.alpha,
-        0.0,
-    );
-    let (each, _, _) = window_gain(
-        window,
-        k,
-        &polished.pose,
-        &bounds.start,
-        Stage::Fine,
-        cfg.alpha,
-        0.0,
-    );
-    (total > cfg.refine_z * se && each).then_some(polished.pose)
-}
-
-/// The refinement's rotation climb over `frames` from `from`, with steps from `steps` down to the
-/// finest, never further than `refine_max_deg` per axis from `bounds.start`.
-fn refine_climb(
-    searcher: &mut Searcher,
-    cfg: &EstimatorConfig,
-    frames: &[&WindowFrame],
-    k: &Intrinsics,
-    bounds: &Bounds,
-    from: &Pose,
-    steps: Steps,
-) -> SearchOutcome {
-    let bounds = Bounds {
-        max_update_rot: cfg.refine_max_deg.to_radians(),
-        ..*bounds
-    };
-    let budget = cfg
-        .refine_evaluations
-        .min(cfg.refine_frame_evaluations / frames.len().max(1));
-    thin_rotation_climb(searcher, cfg, frames, k, from, steps, budget, &bounds)
-}
-
-/// The newest frame(s) alone, within `bounds.max_update_rot` per axis: the coarse stage, then a
-/// rotation-only climb on the thin map; the result if those frames prefer it to the published
-/// extrinsic by `step_z` of their standard errors on both maps, the older frames object by
-/// `step_z_older` of theirs, and it moves some rotation axis by `step_min_deg`, short of the bound.
-fn step_search(
-    searcher: &mut Searcher,
-    cfg: &EstimatorConfig,
-    newest: &[&WindowFrame],
-    older: &[&WindowFrame],
-    k: &Intrinsics,
-    bounds: &Bounds,
-) -> Option<Pose> {
-    let coarse = coarse_search(searcher, cfg, newest, k, bounds);
-    let budget = cfg.step_evaluations.saturating_sub(coarse.evaluations);
-    let fine = thin_rotation_climb(
-        searcher,
-        cfg,
-        newest,
-        k,
-        &coarse.pose,
-        cfg.fine_steps,
-        budget,
-        bounds,
-    );
-    let step = pose_delta(&(fine.pose * bounds.start.inverse()));
-    let largest = step.fixed_rows::<3>(0).amax();
-    if largest < cfg.step_min_deg.to_radians() {
-        return None;
-    }
-    // At the bound the frame wants more than this path may give: a larger shift, or an alias (a
-    // bounded climb trades one axis for another: on the synthetic street a 1° step came out 0.76°
-    // the wrong way in roll). The window gate decides those.
-    let at_bound = largest > (bounds.max_update_rot - cfg.fine_min_steps.rot).max(0.0);
-    if at_bound {
-        return None;
-    }
-    shift_confirmed(
-        cfg,
-        newest,
-        older,
-        k,
-        &fine.pose,
-        &bounds.start,
-        (cfg.step_z, cfg.step_z_older),
-    )
-    .then_some(fine.pose)
-}
-
-/// The newest-frame tests of a shifted extrinsic against the published one: the newest frame(s)
-/// prefer it by `z_newest` of their standard errors on both maps, and the older frames object by
-/// `z_older` of theirs.
-fn shift_confirmed(
-    cfg: &EstimatorConfig,
-    newest: &[&WindowFrame],
-    older: &[&WindowFrame],
-    k: &Intrinsics,
-    shifted: &Pose,
-    published: &Pose,
-    (z_newest, z_older): (f64, f64),
-) -> bool {
-    // Gain of the shifted pose over the published one, and its standard error.
-    let gain = |frames: &[&WindowFrame], stage| {
-        let (_, g, se) = window_gain(frames, k, shifted, published, stage, cfg.alpha, 0.0);
-        (g, se)
-    };
-    let newest_prefers = |stage| {
-        let (g, se) = gain(newest, stage);
-        g > z_newest * se
-    };
-    let older_object = || {
-        let (g, se) = gain(older, Stage::Fine);
-        -g > z_older * se
-    };
-    // On the wide map too: a thin-map optimum the wide map disagrees with sits on a lucky few lines.
-    // And a change, not a scene: the window's older frames must prefer the published extrinsic just
-    // as clearly. A stretch of scene whose lines constrain one direction poorly (pitch against roll,
-    // all points on one side) moves the optimum of several frames in a row the same way; a mount
-    // shift splits the window.
-    newest_prefers(Stage::Fine) && newest_prefers(Stage::Coarse) && older_object()
-}
-
-/// The extrinsic after a mount jump `J` (see [`LocalMapStatus::Registered`]). `T · J` maps the scan
-/// after the jump as `T` mapped the one before (the vehicle's own motion cancels against the
-/// prediction). Only its rotation is kept, as a rotation about the camera's centre: `J`'s translation
-/// is mostly the vehicle's change of speed (centimetres), where a turning mount moves the LiDAR's
-/// centre by millimetres.
-pub fn shifted_by_jump(t: &Pose, j: &Pose) -> Pose {
-    // From the renormalised rotation: a unit quaternion's inverse is its conjugate, so a norm off by
-    // ε comes out of `q · q_J · q⁻¹ · q` off by 3ε, and an extrinsic carried across many jumps stops
-    // being a rotation (measured: norm 0.66 after ~50 jumps of a 1,080-frame replay, the translation
-    // 27 cm off).
-    let q = nalgebra::UnitQuaternion::new_normalize(t.rotation.into_inner());
-    let r = q * j.rotation * q.inverse();
-    Pose::from_parts(nalgebra::Translation3::identity(), r) * Pose::from_parts(t.translation, q)
-}
-
 /// The move of a frame's LiDAR points that lets `published` project them as `l⁻¹ · published`
 /// did: the extrinsic before the mount's move `l` (see [`Estimator::carry_older_frames`]).
 fn carried(published: &Pose, l: &Pose) -> Pose {
     published.inverse() * l.inverse() * published
 }
 
-/// An extrinsic the odometry proposes (the published one shifted by its jump), and where the jump's
-/// motions do not vouch for it ([`MountJump::trusted`]), the rival they leave open: the published
-/// one shifted by the jump's inverse (the registration before held it).
-#[derive(Clone, Copy)]
-struct Proposal {
-    pose: Pose,
-    rival: Option<Pose>,
-}
-
-/// A shift the odometry proposes (`hinted`): a rotation climb from it on the newest frame(s)' thin
-/// map (within `odometry_climb_deg`, or the wider `odometry_escape_deg` climb when those frames
-/// prefer it by `odometry_escape_z`), then the newest-frame tests at `odometry_z`. When they pass,
-/// the climb's pose if the newest frames prefer it to the proposal by `odometry_climb_z`, else the
-/// proposal; when they fail, the proposal unless the newest frames object to it by
-/// `odometry_trust_z`.
-fn hinted_shift(
-    searcher: &mut Searcher,
-    cfg: &EstimatorConfig,
-    newest: &[&WindowFrame],
-    older: &[&WindowFrame],
-    k: &Intrinsics,
-    proposal: &Proposal,
-    bounds: &Bounds,
-) -> Option<Pose> {
-    let hinted = &proposal.pose;
-    let mut climb = |deg: f64| {
-        let around = Bounds {
-            start: *hinted,
-            max_update_rot: deg.to_radians(),
-            ..*bounds
-        };
-        thin_rotation_climb(
-            searcher,
-            cfg,
-            newest,
-            k,
-            hinted,
-            cfg.fine_steps,
-            cfg.step_evaluations,
-            &around,
-        )
-        .pose
-    };
-    // The climb also decides the test: the proposal carries the published extrinsic's error, and
-    // the newest frame's preference for it over the published one is weaker (tested as it is, at 2
-    // standard errors: 0.183° against 0.157° on protocol seeds 1–24).
-    let near = climb(cfg.odometry_climb_deg);
-    let pose = if cfg.odometry_escape_deg > cfg.odometry_climb_deg {
-        let far = climb(cfg.odometry_escape_deg);
-        let (_, g, se) = window_gain(newest, k, &far, &near, Stage::Fine, cfg.alpha, 0.0);
-        if g > cfg.odometry_escape_z * se {
-            far
-        } else {
-            near
-        }
-    } else {
-        near
-    };
-    let z_older = cfg.odometry_z * cfg.step_z_older / cfg.step_z;
-    let confirmed = shift_confirmed(
-        cfg,
-        newest,
-        older,
-        k,
-        &pose,
-        &bounds.start,
-        (cfg.odometry_z, z_older),
-    );
-    if confirmed {
-        let (_, g, se) = window_gain(newest, k, &pose, hinted, Stage::Fine, cfg.alpha, 0.0);
-        return Some(if g > cfg.odometry_climb_z * se {
-            pose
-        } else {
-            *hinted
-        });
-    }
-    // An untrusted proposal is trusted where the newest frame prefers it to its rival as it would
-    // a proposal to the published extrinsic (the two are twice the jump apart: an image that cannot
-    // tell them apart cannot tell a jump from its inverse).
-    let trusted = proposal.rival.is_none_or(|rival| {
-        let (_, g, se) = window_gain(newest, k, hinted, &rival, Stage::Fine, cfg.alpha, 0.0);
-        g > cfg.odometry_z * se
-    });
-    if trusted && cfg.odometry_trust_z > 0.0 {
-        let (_, g, se) = window_gain(
-            newest,
-            k,
-            hinted,
-            &bounds.start,
-            Stage::Fine,
-            cfg.alpha,
-            0.0,
-        );
-        if g > -cfg.odometry_trust_z * se {
-            return Some(*hinted);
-        }
-    }
-    None
-}
-
-/// The coarse stage: the best rotation of a grid around the start, then the first-better climb on the
-/// wide map (rotation only: its steps' translation part is zero, and the wide map has no translation
-/// resolution anyway). Run every frame, it keeps a sudden mount shift of a degree within reach of the
-/// fine stage.
-fn coarse_search(
-    searcher: &mut Searcher,
-    cfg: &EstimatorConfig,
-    window: &[&WindowFrame],
-    k: &Intrinsics,
-    bounds: &Bounds,
-) -> SearchOutcome {
-    let (grid_start, _) = searcher.best_rotation_on_grid(
-        window,
-        k,
-        &bounds.start,
-        Stage::Coarse,
-        cfg.alpha,
-        cfg.coarse_grid_step_deg.to_radians(),
-        cfg.coarse_grid_half,
-        bounds,
-    );
-    searcher.climb(
-        window,
-        k,
-        &grid_start,
-        Stage::Coarse,
-        cfg.alpha,
-        cfg.coarse_steps,
-        cfg.coarse_min_steps,
-        cfg.max_moves,
-        cfg.max_evaluations,
-        bounds,
-    )
-}
-
-/// The fine stage from the coarse result, on the thin map: a rotation-only climb (26 neighbours a
-/// pass, so the budget buys many passes), then the paper's full 6-DoF climb over all 728 neighbours,
-/// within what is left of the iteration caps.
-fn fine_search(
-    searcher: &mut Searcher,
-    cfg: &EstimatorConfig,
-    window: &[&WindowFrame],
-    k: &Intrinsics,
-    coarse: &SearchOutcome,
-    bounds: &Bounds,
-) -> SearchOutcome {
-    let mut moves = coarse.moves;
-    let mut evaluations = coarse.evaluations;
-    let mut outcome = *coarse;
-    let rotation_only = Steps {
-        trans: 0.0,
-        ..cfg.fine_steps
-    };
-    let rotation_min = Steps {
-        trans: 0.0,
-        ..cfg.fine_min_steps
-    };
-    for (start, min) in [
-        (rotation_only, rotation_min),
-        (cfg.fine_steps, cfg.fine_min_steps),
-    ] {
-        let fine = searcher.climb(
-            window,
-            k,
-            &outcome.pose,
-            Stage::Fine,
-            cfg.alpha,
-            start,
-            min,
-            cfg.max_moves.saturating_sub(moves),
-            cfg.max_evaluations.saturating_sub(evaluations),
-            bounds,
-        );
-        moves += fine.moves;
-        evaluations += fine.evaluations;
-        outcome = SearchOutcome {
-            moves,
-            evaluations,
-            start_score: coarse.start_score,
-            ..fine
-        };
-    }
-    outcome
-}
-
-/// Score gain of `a` over `b`, frame by frame: whether every frame prefers `a` by more than `z_frame`
-/// standard errors of its own per-point differences, and the gain and its standard error summed over
-/// the frames.
-fn window_gain(
-    window: &[&WindowFrame],
-    k: &Intrinsics,
-    a: &Pose,
-    b: &Pose,
-    stage: Stage,
-    alpha: f32,
-    z_frame: f64,
-) -> (bool, f64, f64) {
-    let (pa, pb) = (Projection::new(k, a), Projection::new(k, b));
-    let (mut total, mut var, mut each) = (0.0, 0.0, true);
-    for f in window {
-        let (gain, se) = f.paired_gain(&pa, &pb, stage, alpha);
-        total += gain;
-        var += se * se;
-        each &= gain > z_frame * se && gain > 0.0;
-    }
-    (each, total, var.sqrt())
-}
-
-/// `frames` prefer `published` to `candidate` by more than `z` standard errors of their paired
-/// differences together (`z` 0 or no frames: never).
-fn objected_by(
-    frames: &[&WindowFrame],
-    k: &Intrinsics,
-    candidate: &Pose,
-    published: &Pose,
-    stage: Stage,
-    alpha: f32,
-    z: f64,
-) -> bool {
-    if z <= 0.0 || frames.is_empty() {
-        return false;
-    }
-    let (_, total, se) = window_gain(frames, k, candidate, published, stage, alpha, 0.0);
-    total < -z * se
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::Delta;
 
     #[test]
     fn carried_frames_project_under_the_proposal_as_under_the_extrinsic_before_the_jump() {
@@ -1713,6 +1039,33 @@ mod tests {
         (est, truth)
     }
 
+    /// The evidence of `kept` (the newest 3 the window) on the fine stage, its search bounded about
+    /// `truth` and started from `published`.
+    fn evidence<'a>(
+        cfg: &'a EstimatorConfig,
+        k: Intrinsics,
+        kept: &'a [&'a WindowFrame],
+        truth: Pose,
+        published: Pose,
+    ) -> Evidence<'a> {
+        Evidence {
+            cfg,
+            k,
+            kept,
+            n: 3,
+            stage: Stage::Fine,
+            bounds: Bounds {
+                reference: truth,
+                max_rot: cfg.max_offset_deg.to_radians(),
+                max_trans: cfg.max_offset_m,
+                start: published,
+                max_update_rot: cfg.max_update_deg.to_radians(),
+            },
+            epoch: 0,
+            mount_frames: 0,
+        }
+    }
+
     #[test]
     fn an_odometry_proposal_is_taken_unless_the_newest_frame_objects() {
         use crate::geometry::{PoseError, delta_pose};
@@ -1723,13 +1076,6 @@ mod tests {
         let k = est.k;
         let d = 0.5f64.to_radians();
         let off = delta_pose(&Delta::new(d, -d, d, 0.0, 0.0, 0.0)) * truth;
-        let bounds = |start: Pose| Bounds {
-            reference: truth,
-            max_rot: est.cfg.max_offset_deg.to_radians(),
-            max_trans: est.cfg.max_offset_m,
-            start,
-            max_update_rot: est.cfg.max_update_deg.to_radians(),
-        };
         for trust_z in [0.0, 2.0] {
             let cfg = EstimatorConfig {
                 odometry_trust_z: trust_z,
@@ -1739,14 +1085,13 @@ mod tests {
             // odometry proposes the truth. (Older frames saw the same mount here, so only the
             // newest frame's preference can pass the proposal: the trust path.)
             let mut hinted = |pose: Pose, rival: Option<Pose>, published: Pose| {
-                hinted_shift(
+                let ev = evidence(&cfg, k, &kept, truth, published);
+                jump::hinted_shift(
                     &mut est.searcher,
-                    &cfg,
+                    &ev,
                     newest,
                     older,
-                    &k,
-                    &Proposal { pose, rival },
-                    &bounds(published),
+                    &jump::Proposal { pose, rival },
                 )
             };
             let taken = hinted(truth, None, off);
@@ -1775,16 +1120,9 @@ mod tests {
         let older: Vec<&WindowFrame> = kept.iter().collect();
         let d = 0.5f64.to_radians();
         let off = delta_pose(&Delta::new(d, -d, d, 0.0, 0.0, 0.0)) * truth;
+        let ev = |published: Pose| evidence(&est.cfg, est.k, &older, truth, published);
         let objects = |candidate: &Pose, published: &Pose, z: f64| {
-            objected_by(
-                &older,
-                &est.k,
-                candidate,
-                published,
-                Stage::Fine,
-                est.cfg.alpha,
-                z,
-            )
+            decide::objected_by(&ev(*published), &older, candidate, z)
         };
         // Frames that saw the truth refuse a move away from it, and let a move to it pass.
         assert!(objects(&off, &truth, 2.0));
@@ -1792,15 +1130,7 @@ mod tests {
         // Off, or no older frames: nothing refused.
         assert!(!objects(&off, &truth, 0.0));
         let none: [&WindowFrame; 0] = [];
-        assert!(!objected_by(
-            &none,
-            &est.k,
-            &off,
-            &truth,
-            Stage::Fine,
-            est.cfg.alpha,
-            2.0
-        ));
+        assert!(!decide::objected_by(&ev(truth), &none, &off, 2.0));
     }
 
     #[test]

@@ -9,6 +9,7 @@
 pub mod beams;
 pub mod camera;
 pub mod config;
+pub mod decide;
 pub mod estimator;
 pub mod geometry;
 pub mod image_features;
