@@ -60,4 +60,4 @@ print(json.dumps({
     "mean_axis_error_deg": round(sum(sum(abs(x) for x in e) / 3 for e in errs) / max(1, len(errs)), 4),
 }, indent=1))
 PY
-rm -rf "$out"
+[ -n "${KEEP_OUT:-}" ] && echo "kept: $out" || rm -rf "$out"

@@ -48,6 +48,22 @@ pub enum ResetReason {
     Implausible,
 }
 
+/// What a registration's motion is for.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Precision {
+    /// Merging the scan's line points into the local map and de-skewing them: NDT's full precision.
+    LocalMap,
+    /// The jump check alone, on a scan that joins no local map (the daemon's CPU budget): NDT on
+    /// every [`THINNING`]-th of the scan's voxels.
+    JumpCheck,
+}
+
+/// Measured on every consecutive pair of scans of drive 0013 (frames 0–71): NDT on every 2nd voxel
+/// of the source scan takes 1.9 ms against 4.3 ms (2 threads), and its motion's rotation is within
+/// 0.019° of the full registration's (0.008° on average): a twentieth of `odometry_jump_deg`
+/// (every 4th: 1.2–1.4 ms, within 0.045°).
+const THINNING: usize = 2;
+
 /// Lines of one past scan, kept for the local map, with its pose in the odometry frame.
 struct StoredScan {
     lines: LineCloud,
@@ -152,7 +168,7 @@ impl LocalMap {
         // The registration and the scan's line points need nothing of each other (the de-skew
         // below needs the motion): side by side they fill the core the image stage leaves.
         let (status, stats) = rayon::join(
-            || odometry.advance(scan.points, stamp_s),
+            || odometry.advance(scan.points, stamp_s, Precision::LocalMap),
             || lidar.extract(scan, k, t, lines),
         );
         self.finish(status, stats, stamp_s)
@@ -164,7 +180,9 @@ impl LocalMap {
     pub(crate) fn register(&mut self, scan: &ScanView<'_>, stamp_s: f64) -> LocalMapStatus {
         let slot = (self.newest + 1) % self.scans.len();
         self.newest = slot;
-        let status = self.odometry.advance(scan.points, stamp_s);
+        let status = self
+            .odometry
+            .advance(scan.points, stamp_s, Precision::JumpCheck);
         if let LocalMapStatus::Reset(_) = status {
             for s in self.scans.iter_mut() {
                 s.valid = false;
@@ -288,9 +306,14 @@ impl Odometry {
 
     /// Register a scan onto the one before it and make it the target of the next; a reset (first
     /// scan, time jump, failed registration) restarts the pose at the identity.
-    fn advance(&mut self, points: &[[f32; 4]], stamp_s: f64) -> LocalMapStatus {
+    fn advance(
+        &mut self,
+        points: &[[f32; 4]],
+        stamp_s: f64,
+        precision: Precision,
+    ) -> LocalMapStatus {
         self.ndt.load(points);
-        let status = self.register(stamp_s);
+        let status = self.register(stamp_s, precision);
         if let LocalMapStatus::Reset(_) = status {
             self.odom = Pose::identity();
             self.motion = Pose::identity();
@@ -304,7 +327,7 @@ impl Odometry {
     }
 
     /// Register the scan the NDT has loaded onto the one before it.
-    fn register(&mut self, stamp_s: f64) -> LocalMapStatus {
+    fn register(&mut self, stamp_s: f64, precision: Precision) -> LocalMapStatus {
         let Some(last) = self.last_stamp else {
             return LocalMapStatus::Reset(ResetReason::FirstScan);
         };
@@ -318,7 +341,17 @@ impl Odometry {
         if dt > self.max_gap_s {
             return LocalMapStatus::Reset(ResetReason::TimeGap);
         }
-        match self.ndt.align_loaded(&self.motion) {
+        let registered = match precision {
+            Precision::LocalMap => self.ndt.align_loaded(&self.motion),
+            Precision::JumpCheck => match self.ndt.align_loaded_thinned(&self.motion, THINNING) {
+                Ok(r) if !self.near_a_jump(&r.transform, dt) => Ok(r),
+                // Where the thinned motion comes near a jump (or fails), the full registration
+                // decides, as the local map's would: the jump test, and the jump's frame when the
+                // image then judges it, see what they see at full rate.
+                _ => self.ndt.align_loaded(&self.motion),
+            },
+        };
+        match registered {
             Ok(r) => {
                 let step = r.transform.translation.vector.norm();
                 // 50 m/s or 15° between two scans is not a vehicle: a false optimum.
@@ -341,6 +374,17 @@ impl Odometry {
             Err(NdtError::NoTarget) => LocalMapStatus::Reset(ResetReason::FirstScan),
             Err(_) => LocalMapStatus::Reset(ResetReason::Registration),
         }
+    }
+
+    /// Whether a motion registered on a thinned scan may be the departure of a jump: it departs
+    /// from the prediction by half the jump threshold (the thinning moves it by a twentieth, see
+    /// [`THINNING`]), or there is no settled prediction to compare it with (after a reset).
+    fn near_a_jump(&self, motion: &Pose, dt: f64) -> bool {
+        self.ambiguous.is_some()
+            || self.unvouched
+            || self
+                .predicted
+                .is_none_or(|p| departs(&p, &(*motion, dt)).rotation.angle() >= 0.5 * self.jump_rad)
     }
 
     /// Whether `motion` (over `dt`) departs from the vehicle's by a mount jump; updates the

@@ -430,6 +430,9 @@ pub struct Ndt {
     ratios: [i64; 2],
     voxels: VoxelTable,
     source: Vec<[f32; 3]>,
+    /// Every `stride`-th source point, for a registration that needs less precision
+    /// ([`Ndt::align_loaded_thinned`]).
+    thinned: Vec<[f32; 3]>,
     has_target: bool,
 }
 
@@ -449,6 +452,7 @@ impl Ndt {
             ],
             ratios: [2 << k, 1 << k],
             source: Vec::with_capacity(voxels.keys.len() / 2),
+            thinned: Vec::with_capacity(voxels.keys.len() / 2),
             voxels,
             has_target: false,
             cfg,
@@ -516,13 +520,32 @@ impl Ndt {
 
     /// Register the loaded scan onto the target, starting from `initial` (source → target).
     pub fn align_loaded(&mut self, initial: &Pose) -> Result<NdtResult, NdtError> {
+        self.align_points(&self.source, initial)
+    }
+
+    /// [`Ndt::align_loaded`] on every `stride`-th of the scan's voxels: about `stride` times less
+    /// work, for a registration whose motion needs less precision than the local map's.
+    pub fn align_loaded_thinned(
+        &mut self,
+        initial: &Pose,
+        stride: usize,
+    ) -> Result<NdtResult, NdtError> {
+        let mut thinned = std::mem::take(&mut self.thinned);
+        thinned.clear();
+        thinned.extend(self.source.iter().step_by(stride.max(1)));
+        let result = self.align_points(&thinned, initial);
+        self.thinned = thinned;
+        result
+    }
+
+    fn align_points(&self, source: &[[f32; 3]], initial: &Pose) -> Result<NdtResult, NdtError> {
         if !self.has_target {
             return Err(NdtError::NoTarget);
         }
         let cells = self.levels[1].cells.len();
-        if self.source.len() < 50 || cells < 20 {
+        if source.len() < 50 || cells < 20 {
             return Err(NdtError::TooFewPoints {
-                source: self.source.len(),
+                source: source.len(),
                 cells,
             });
         }
@@ -539,8 +562,8 @@ impl Ndt {
             };
             for _ in 0..budget {
                 iterations += 1;
-                let (h, g, matched) = self.normal_equations(&self.levels[level], &t);
-                ratio = matched as f64 / self.source.len() as f64;
+                let (h, g, matched) = normal_equations(&self.levels[level], &t, source);
+                ratio = matched as f64 / source.len() as f64;
                 let damped = h + Matrix6::identity() * (1e-6 * h.trace().max(1e-9));
                 let Some(chol) = damped.cholesky() else {
                     return Err(NdtError::Degenerate);
@@ -568,21 +591,26 @@ impl Ndt {
             converged,
         })
     }
+}
 
-    fn normal_equations(&self, grid: &TargetGrid, t: &Pose) -> (Matrix6<f64>, Vector6<f64>, usize) {
-        let mut parts = [Normal::zero(); CHUNKS];
-        let len = self.source.len().div_ceil(CHUNKS).max(1);
-        parts
-            .par_iter_mut()
-            .zip(self.source.par_chunks(len))
-            .for_each(|(part, chunk)| *part = normal_chunk(grid, t, chunk));
-        let sum = parts.iter().fold(Normal::zero(), |a, p| Normal {
-            h: a.h + p.h,
-            g: a.g + p.g,
-            matched: a.matched + p.matched,
-        });
-        (sum.h, sum.g, sum.matched)
-    }
+/// The normal equations of `source` moved by `t` against `grid`'s cells, summed over chunks.
+fn normal_equations(
+    grid: &TargetGrid,
+    t: &Pose,
+    source: &[[f32; 3]],
+) -> (Matrix6<f64>, Vector6<f64>, usize) {
+    let mut parts = [Normal::zero(); CHUNKS];
+    let len = source.len().div_ceil(CHUNKS).max(1);
+    parts
+        .par_iter_mut()
+        .zip(source.par_chunks(len))
+        .for_each(|(part, chunk)| *part = normal_chunk(grid, t, chunk));
+    let sum = parts.iter().fold(Normal::zero(), |a, p| Normal {
+        h: a.h + p.h,
+        g: a.g + p.g,
+        matched: a.matched + p.matched,
+    });
+    (sum.h, sum.g, sum.matched)
 }
 
 /// The normal equations of `points` (source) moved by `t` against the cells of `grid`.
@@ -775,17 +803,27 @@ mod tests {
         let mut ndt = Ndt::new(NdtConfig::default());
         ndt.set_target(&target);
         let r = ndt.align(&source, &Pose::identity()).expect("registration");
-        let err = r.transform * motion.inverse();
-        assert!(
-            err.translation.vector.norm() < 0.05,
-            "translation error {:?}",
-            err.translation
-        );
-        assert!(
-            err.rotation.angle() < 0.2f64.to_radians(),
-            "rotation error {:?}",
-            err.rotation.scaled_axis()
-        );
+        // Thinned: every voxel is the full registration itself; every 2nd still finds the motion.
+        let every = ndt
+            .align_loaded_thinned(&Pose::identity(), 1)
+            .expect("registration");
+        assert_eq!(every.transform, r.transform);
+        let thinned = ndt
+            .align_loaded_thinned(&Pose::identity(), 2)
+            .expect("registration");
+        for t in [r.transform, thinned.transform] {
+            let err = t * motion.inverse();
+            assert!(
+                err.translation.vector.norm() < 0.05,
+                "translation error {:?}",
+                err.translation
+            );
+            assert!(
+                err.rotation.angle() < 0.2f64.to_radians(),
+                "rotation error {:?}",
+                err.rotation.scaled_axis()
+            );
+        }
     }
 
     #[test]

@@ -76,44 +76,86 @@ fn maps_without_detected_lines_are_refused() {
     assert!(err.to_string().contains("no image detected"), "{err}");
 }
 
-/// The daemon's budget runs the odometry alone on a frame it does not judge, and completes the
-/// LiDAR stage when that odometry saw a jump: completed, it is the LiDAR stage run in one go, and a
-/// frame with the odometry alone leaves the next frame's local map without its lines only.
+/// The daemon's budget runs the odometry alone on a frame it does not judge (NDT on a thinned
+/// scan: only the jump check needs it), and completes the LiDAR stage when that odometry saw a
+/// jump: completed, it is the LiDAR stage run in one go, bit for bit (a motion near a jump is
+/// registered at full precision); away from a jump, the thinned motion is within a twentieth of the
+/// jump threshold of the full one, and the next frame's local map lacks that frame's lines only.
 #[test]
 fn the_odometry_then_the_lines_is_the_lidar_stage() {
+    use calib_core::LocalMapStatus;
     let world = SyntheticWorld::new(3);
-    let new = || {
-        Estimator::new(
-            EstimatorConfig::default(),
-            world.intrinsics,
-            world.t_cam_lidar,
-        )
-    };
+    let cfg = EstimatorConfig::default();
+    let new = || Estimator::new(cfg.clone(), world.intrinsics, world.t_cam_lidar);
     let (mut whole, mut split) = (new(), new());
-    for i in 0..6 {
-        let f = world.frame(i);
+    let motion = |s: &LocalMapStatus| match *s {
+        LocalMapStatus::Registered {
+            step_m,
+            step_deg,
+            jump,
+            ..
+        } => (step_m, step_deg, jump.is_some()),
+        LocalMapStatus::Reset(_) => (f64::NAN, f64::NAN, false),
+    };
+    let threshold_deg = cfg.odometry_jump_deg;
+    for i in 0..7 {
+        let mut f = world.frame(i);
+        if i == 6 {
+            // The LiDAR's mount turns by twice the threshold about its vertical axis.
+            let (s, c) = (2.0 * threshold_deg as f32).to_radians().sin_cos();
+            for p in &mut f.scan {
+                let (x, y) = (p[0], p[1]);
+                (p[0], p[1]) = (c * x + s * y, -s * x + c * y);
+            }
+        }
         let scan = ScanView { points: &f.scan };
         let a = whole.prepare_lidar(&scan, f.stamp_s).expect("scan");
         let status = split.prepare_odometry(&scan, f.stamp_s).expect("scan");
-        let b = split.prepare_lines(&scan, status);
-        assert_eq!(a, b, "frame {i}");
+        let (am, bm) = (motion(&a.1), motion(&status));
+        assert_eq!(am.2, i == 6, "frame {i}: jump seen {:?}", a.1);
+        if i <= 1 {
+            // The first registrations: nothing settled to compare them with, so at full precision.
+            let b = split.prepare_lines(&scan, status);
+            assert_eq!(a, b, "frame {i}");
+        } else if am.2 {
+            // The jump, registered at full precision; it is told against a prediction (the motion
+            // before) that the thinning moved.
+            let jump = |s: &LocalMapStatus| match *s {
+                LocalMapStatus::Registered { jump: Some(j), .. } => j.pose,
+                _ => panic!("frame {i}: no jump in {s:?}"),
+            };
+            let off_deg = (jump(&a.1).inverse() * jump(&status))
+                .rotation
+                .angle()
+                .to_degrees();
+            assert!(
+                off_deg < threshold_deg / 20.0,
+                "frame {i}: the jumps {off_deg}° apart"
+            );
+            assert!((am.1 - bm.1).abs() < 1e-6, "frame {i}: {am:?} {bm:?}");
+            let b = split.prepare_lines(&scan, status);
+            assert_eq!(a.0, b.0, "frame {i}: the line points are the scan's");
+        } else {
+            assert_eq!(bm.2, am.2, "frame {i}");
+            assert!(
+                (am.1 - bm.1).abs() < threshold_deg / 20.0,
+                "frame {i}: {am:?} {bm:?}"
+            );
+            assert!((am.0 - bm.0).abs() < 0.02, "frame {i}: {am:?} {bm:?}");
+            let b = split.prepare_lines(&scan, status);
+            assert_eq!(a.0, b.0, "frame {i}: the line points are the scan's");
+        }
     }
-    // A frame with the odometry alone: the registration is the same, and the next frame merges one
-    // scan fewer.
-    let f = world.frame(6);
-    let scan = ScanView { points: &f.scan };
-    let (_, a) = whole.prepare_lidar(&scan, f.stamp_s).expect("scan");
-    let b = split.prepare_odometry(&scan, f.stamp_s).expect("scan");
-    let step = |s: &calib_core::LocalMapStatus| match *s {
-        calib_core::LocalMapStatus::Registered { step_m, .. } => step_m,
-        calib_core::LocalMapStatus::Reset(_) => f64::NAN,
-    };
-    assert_eq!(step(&a), step(&b));
+    // A frame with the odometry alone: the next frame merges one scan fewer.
     let f = world.frame(7);
     let scan = ScanView { points: &f.scan };
-    let merged = |s: calib_core::LocalMapStatus| match s {
-        calib_core::LocalMapStatus::Registered { scans, .. } => scans,
-        calib_core::LocalMapStatus::Reset(_) => 0,
+    whole.prepare_lidar(&scan, f.stamp_s).expect("scan");
+    split.prepare_odometry(&scan, f.stamp_s).expect("scan");
+    let f = world.frame(8);
+    let scan = ScanView { points: &f.scan };
+    let merged = |s: LocalMapStatus| match s {
+        LocalMapStatus::Registered { scans, .. } => scans,
+        LocalMapStatus::Reset(_) => 0,
     };
     let (_, a) = whole.prepare_lidar(&scan, f.stamp_s).expect("scan");
     let (_, b) = split.prepare_lidar(&scan, f.stamp_s).expect("scan");

@@ -281,6 +281,10 @@ fn run(args: Args) -> Result<()> {
             points_h: rep.points_h,
             points_v: rep.points_v,
             segments: rep.image.segments_kept,
+            ndt_iterations: match rep.local_map {
+                LocalMapStatus::Registered { iterations, .. } => iterations,
+                LocalMapStatus::Reset(_) => 0,
+            },
         });
     }
     let events: Vec<u64> = drift.events.iter().map(|e| e.0).collect();
@@ -345,6 +349,7 @@ fn shed_record(
         points_h: 0,
         points_v: 0,
         segments: 0,
+        ndt_iterations: 0,
         ..last.clone()
     }
 }

@@ -46,6 +46,8 @@ pub struct FrameRecord {
     pub points_h: usize,
     pub points_v: usize,
     pub segments: usize,
+    /// NDT's iterations registering this scan onto the last (0: the local map started afresh).
+    pub ndt_iterations: usize,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -387,6 +389,7 @@ mod tests {
             points_h: 0,
             points_v: 0,
             segments: 0,
+            ndt_iterations: 0,
         }
     }
 
