@@ -44,11 +44,17 @@ struct Slot {
     sq: [f64; 6],
 }
 
-/// A hash table of voxels keyed by integer cell coordinates.
+/// A hash table of voxels keyed by integer cell coordinates: an open-addressed index of keys into
+/// the voxels stored densely in the order they were first met. Only the voxels a scan has occupy
+/// memory, and points in scan order fill it nearly in sequence: as 2¹⁷ slots of moments hashed at
+/// random, the three tables held 31 MB resident and a scan's voxelisation missed the cache on
+/// almost every point (docs/history.md).
 struct VoxelTable {
-    keys: Vec<u64>,
-    slots: Vec<Slot>,
-    used: Vec<u32>,
+    /// (key, index into `voxels`), at most half full; [`EMPTY`] where free.
+    index: Vec<(u64, u32)>,
+    /// The index positions in use, to clear them.
+    taken: Vec<u32>,
+    voxels: Vec<(u64, Slot)>,
     mask: usize,
     bits: u32,
     inv_res: f32,
@@ -68,9 +74,9 @@ impl VoxelTable {
     fn new(capacity_pow2: u32, res: f32) -> Self {
         let n = 1usize << capacity_pow2;
         VoxelTable {
-            keys: vec![EMPTY; n],
-            slots: vec![Slot::default(); n],
-            used: Vec::with_capacity(n / 2),
+            index: vec![(EMPTY, 0); n],
+            taken: Vec::with_capacity(n / 2),
+            voxels: Vec::with_capacity(n / 2),
             mask: n - 1,
             bits: capacity_pow2,
             inv_res: 1.0 / res,
@@ -78,11 +84,16 @@ impl VoxelTable {
     }
 
     fn clear(&mut self) {
-        for &u in &self.used {
-            self.keys[u as usize] = EMPTY;
-            self.slots[u as usize] = Slot::default();
+        for &i in &self.taken {
+            self.index[i as usize].0 = EMPTY;
         }
-        self.used.clear();
+        self.taken.clear();
+        self.voxels.clear();
+    }
+
+    /// The voxels, in the order they were first met: key and moments.
+    fn iter(&self) -> impl Iterator<Item = &(u64, Slot)> {
+        self.voxels.iter()
     }
 
     #[inline]
@@ -114,12 +125,12 @@ impl VoxelTable {
     }
 
     #[cfg(test)]
-    fn find(&self, key: u64) -> Option<usize> {
+    fn find(&self, key: u64) -> Option<&Slot> {
         let mut i = start_slot(key, self.bits);
         loop {
-            let k = self.keys[i];
+            let (k, v) = self.index[i];
             if k == key {
-                return Some(i);
+                return Some(&self.voxels[v as usize].1);
             }
             if k == EMPTY {
                 return None;
@@ -128,26 +139,28 @@ impl VoxelTable {
         }
     }
 
-    /// The slot of `key`, inserted empty when new; `None` when the table is full.
+    /// The moments of `key`, inserted empty when new; `None` when the table is full.
     fn slot(&mut self, key: u64) -> Option<&mut Slot> {
         let mut i = start_slot(key, self.bits);
-        loop {
-            let k = self.keys[i];
+        let v = loop {
+            let (k, v) = self.index[i];
             if k == key {
-                break;
+                break v as usize;
             }
             if k == EMPTY {
                 // Keep the load factor at most one half so probes stay short.
-                if self.used.len() * 2 >= self.keys.len() {
+                if self.voxels.len() * 2 >= self.index.len() {
                     return None;
                 }
-                self.keys[i] = key;
-                self.used.push(i as u32);
-                break;
+                let v = self.voxels.len();
+                self.index[i] = (key, v as u32);
+                self.taken.push(i as u32);
+                self.voxels.push((key, Slot::default()));
+                break v;
             }
             i = (i + 1) & self.mask;
-        }
-        Some(&mut self.slots[i])
+        };
+        Some(&mut self.voxels[v].1)
     }
 
     /// Insert a point; `false` when the table is full (the point is then ignored).
@@ -331,7 +344,7 @@ struct TargetGrid {
 impl TargetGrid {
     fn new(res: f32) -> Self {
         let table = VoxelTable::new(17, res);
-        let n = table.keys.len();
+        let n = table.index.len();
         TargetGrid {
             table,
             // The table holds at most n / 2 voxels, so at most that many cells.
@@ -347,13 +360,12 @@ impl TargetGrid {
     fn build(&mut self, base: &VoxelTable, ratio: i64, min_points: u32) {
         self.cells.clear();
         self.table.clear();
-        for &u in &base.used {
-            let c = VoxelTable::coords(base.keys[u as usize]);
+        for (key, moments) in base.iter() {
+            let c = VoxelTable::coords(*key);
             let parent = VoxelTable::key_of_coords(c.map(|v| v.div_euclid(ratio)));
-            self.table.merge(parent, &base.slots[u as usize]);
+            self.table.merge(parent, moments);
         }
-        for &u in &self.table.used {
-            let s = self.table.slots[u as usize];
+        for &(key, s) in self.table.iter() {
             if s.count < min_points {
                 continue;
             }
@@ -379,7 +391,6 @@ impl TargetGrid {
             let lam = eig.eigenvalues.map(|l| 1.0 / l.max(floor));
             let info =
                 eig.eigenvectors * Matrix3::from_diagonal(&lam) * eig.eigenvectors.transpose();
-            let key = self.table.keys[u as usize];
             self.cells.push(Cell { key, mean, info });
         }
         self.index[..self.index_len].fill((EMPTY, NO_CELL));
@@ -451,8 +462,8 @@ impl Ndt {
                 TargetGrid::new(cfg.resolution_m),
             ],
             ratios: [2 << k, 1 << k],
-            source: Vec::with_capacity(voxels.keys.len() / 2),
-            thinned: Vec::with_capacity(voxels.keys.len() / 2),
+            source: Vec::with_capacity(voxels.index.len() / 2),
+            thinned: Vec::with_capacity(voxels.index.len() / 2),
             voxels,
             has_target: false,
             cfg,
@@ -485,8 +496,7 @@ impl Ndt {
             }
         }
         self.source.clear();
-        for &u in &self.voxels.used {
-            let s = self.voxels.slots[u as usize];
+        for (_, s) in self.voxels.iter() {
             let c = s.count as f64;
             self.source.push([
                 (s.sum[0] / c) as f32,
@@ -520,7 +530,7 @@ impl Ndt {
 
     /// Register the loaded scan onto the target, starting from `initial` (source → target).
     pub fn align_loaded(&mut self, initial: &Pose) -> Result<NdtResult, NdtError> {
-        self.align_points(&self.source, initial)
+        self.align_points(&self.source, initial, Threads::Pool)
     }
 
     /// [`Ndt::align_loaded`] on every `stride`-th of the scan's voxels: about `stride` times less
@@ -533,12 +543,19 @@ impl Ndt {
         let mut thinned = std::mem::take(&mut self.thinned);
         thinned.clear();
         thinned.extend(self.source.iter().step_by(stride.max(1)));
-        let result = self.align_points(&thinned, initial);
+        // A frame nobody waits on: one thread, so that the pool's wake-ups between iterations cost
+        // no CPU (measured in docs/history.md); the chunks are the same, so is the result.
+        let result = self.align_points(&thinned, initial, Threads::One);
         self.thinned = thinned;
         result
     }
 
-    fn align_points(&self, source: &[[f32; 3]], initial: &Pose) -> Result<NdtResult, NdtError> {
+    fn align_points(
+        &self,
+        source: &[[f32; 3]],
+        initial: &Pose,
+        threads: Threads,
+    ) -> Result<NdtResult, NdtError> {
         if !self.has_target {
             return Err(NdtError::NoTarget);
         }
@@ -562,7 +579,7 @@ impl Ndt {
             };
             for _ in 0..budget {
                 iterations += 1;
-                let (h, g, matched) = normal_equations(&self.levels[level], &t, source);
+                let (h, g, matched) = normal_equations(&self.levels[level], &t, source, threads);
                 ratio = matched as f64 / source.len() as f64;
                 let damped = h + Matrix6::identity() * (1e-6 * h.trace().max(1e-9));
                 let Some(chol) = damped.cholesky() else {
@@ -593,18 +610,35 @@ impl Ndt {
     }
 }
 
-/// The normal equations of `source` moved by `t` against `grid`'s cells, summed over chunks.
+/// Where a registration's chunks run.
+#[derive(Clone, Copy)]
+enum Threads {
+    /// rayon's pool: the frame's latency.
+    Pool,
+    /// The calling thread: the CPU.
+    One,
+}
+
+/// The normal equations of `source` moved by `t` against `grid`'s cells, summed over chunks in
+/// order, so that the sum does not depend on `threads`.
 fn normal_equations(
     grid: &TargetGrid,
     t: &Pose,
     source: &[[f32; 3]],
+    threads: Threads,
 ) -> (Matrix6<f64>, Vector6<f64>, usize) {
     let mut parts = [Normal::zero(); CHUNKS];
     let len = source.len().div_ceil(CHUNKS).max(1);
-    parts
-        .par_iter_mut()
-        .zip(source.par_chunks(len))
-        .for_each(|(part, chunk)| *part = normal_chunk(grid, t, chunk));
+    match threads {
+        Threads::Pool => parts
+            .par_iter_mut()
+            .zip(source.par_chunks(len))
+            .for_each(|(part, chunk)| *part = normal_chunk(grid, t, chunk)),
+        Threads::One => parts
+            .iter_mut()
+            .zip(source.chunks(len))
+            .for_each(|(part, chunk)| *part = normal_chunk(grid, t, chunk)),
+    }
     let sum = parts.iter().fold(Normal::zero(), |a, p| Normal {
         h: a.h + p.h,
         g: a.g + p.g,
@@ -847,11 +881,10 @@ mod tests {
                         direct.add([p[0], p[1], p[2]]);
                     }
                 }
-                assert_eq!(direct.used.len(), level.table.used.len());
-                for &u in &direct.used {
-                    let key = direct.keys[u as usize];
-                    let i = level.table.find(key).expect("the same cells");
-                    let (a, b) = (&direct.slots[u as usize], &level.table.slots[i]);
+                assert_eq!(direct.voxels.len(), level.table.voxels.len());
+                for (key, a) in direct.iter() {
+                    let key = *key;
+                    let b = level.table.find(key).expect("the same cells");
                     assert_eq!(a.count, b.count, "cell {:?}", VoxelTable::coords(key));
                     for k in 0..3 {
                         assert!((a.sum[k] - b.sum[k]).abs() < 1e-6 * a.sum[k].abs().max(1.0));
@@ -879,12 +912,9 @@ mod tests {
             let min_points = ndt.cfg.min_points_per_cell;
             for (level, before) in ndt.levels.iter().zip(before.iter_mut()) {
                 // The last scan's cells that this one lacks are gone from the index.
-                let gone = before.iter().filter(|&&k| {
-                    level
-                        .table
-                        .find(k)
-                        .is_none_or(|i| level.table.slots[i].count < min_points)
-                });
+                let gone = before
+                    .iter()
+                    .filter(|&&k| level.table.find(k).is_none_or(|s| s.count < min_points));
                 assert!(gone.clone().count() > 0 || before.is_empty());
                 for &k in gone {
                     assert!(
@@ -895,8 +925,7 @@ mod tests {
                 }
                 before.clear();
                 let mut cells = 0;
-                for &u in &level.table.used {
-                    let (key, s) = (level.table.keys[u as usize], &level.table.slots[u as usize]);
+                for &(key, ref s) in level.table.iter() {
                     let found = level.cell(key);
                     assert_eq!(
                         found.is_some(),
