@@ -92,11 +92,19 @@ struct Args {
 }
 
 fn main() {
+    // mimalloc advises transparent huge pages on its arena, and khugepaged then backs every 2 MB
+    // region the daemon has touched at all with a whole huge page: 211-213 MB resident against
+    // 147-156 MB without, at no measured CPU cost (bench/sidecar-cpu.sh, docs/history.md). Before
+    // the first large allocation, so that no region is backed yet.
+    let thp = nix::sys::prctl::set_thp_disable(true);
     if let Err(e) = calib_core::check_cpu() {
         eprintln!("calibrator-daemon: error: {e}");
         std::process::exit(1);
     }
     calib_sidecar::init_tracing();
+    if let Err(e) = thp {
+        tracing::warn!(error = %e, "could not opt out of transparent huge pages; resident memory will be higher");
+    }
     match run(Args::parse()) {
         Ok(()) => {}
         Err(e) => {
@@ -860,6 +868,10 @@ fn worker_loop(
                         Ok(Some((lidar, local_map))) => {
                             // The odometry saw the mount move: this frame is judged with its
                             // image after all, and every frame after until the verdict settles.
+                            tracing::info!(
+                                seq = scan.user_header().sequence,
+                                "the odometry saw the mount move; every frame is judged until the verdict settles"
+                            );
                             budget.alarm();
                             e.prepare_image(&image_view(&camera)).map(|image| Prepared {
                                 image,
@@ -996,6 +1008,7 @@ fn worker_loop(
         // A window that prefers another extrinsic in every frame brings back every frame too:
         // on the budget's sparse frames alone, a slow drift went uncorrected (72 s at 0.1° per
         // 10 s: 0.7° off at the end).
+        let was_steady = budget.steady();
         budget.full_frame(
             cpu_now - cpu_start,
             matches!(
@@ -1004,6 +1017,14 @@ fn worker_loop(
             ) && !rep.miscalibrated
                 && !rep.window_disagrees,
         );
+        if was_steady && !budget.steady() {
+            tracing::info!(
+                seq = sh.sequence,
+                miscalibrated = rep.miscalibrated,
+                window_disagrees = rep.window_disagrees,
+                "the verdict is unsettled; every frame is judged until it settles"
+            );
+        }
         latency.record_cpu(t_pub, cpu_now, budget.steady());
         // Release the shared-memory samples before the (slow) state write.
         drop((camera, scan_sample));
