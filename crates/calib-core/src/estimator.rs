@@ -7,7 +7,7 @@ pub use crate::decide::jump::shifted_by_jump;
 use crate::decide::{self, Evidence, jump, refinement, window};
 use crate::geometry::{Intrinsics, Pose, Projection};
 use crate::image_features::{
-    ImageError, ImageFeatures, ImageStats, ImageView, ScoreMap, ScoreMaps,
+    Detail, ImageError, ImageFeatures, ImageStats, ImageView, ScoreMap, ScoreMaps,
 };
 use crate::lidar_features::{LidarFeatures, LidarStats, PointsSoA, ScanError, ScanView};
 use crate::local_map::LocalMap;
@@ -330,6 +330,12 @@ impl Estimator {
     /// Restart from a given extrinsic (persisted state), keeping the search bounds of the initial one.
     pub fn set_extrinsic(&mut self, t: Pose) {
         self.accepted = t;
+    }
+
+    /// The detail of the image stage from the next image on: [`Detail::Coarse`] scales a frame's
+    /// work down when the cores are taken.
+    pub fn set_image_detail(&mut self, detail: Detail) {
+        self.image.set_detail(detail);
     }
 
     /// Forget the window and the local map (a seam in the input).

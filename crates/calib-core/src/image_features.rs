@@ -327,9 +327,10 @@ pub struct ImageFeatures {
     coarse_lut: Vec<f32>,
     fine_lut: Vec<f32>,
     segments: Vec<[f32; 4]>,
-    /// One detector per band of rows (upper, lower), run side by side.
-    lsd: [LineDetector; 2],
-    lsd_offset: f64,
+    /// One detector per band of rows (upper, lower), run side by side, and their subsampling
+    /// offset; per [`Detail`].
+    lsd: [([LineDetector; 2], f64); 2],
+    detail: Detail,
     /// What [`ImageFeatures::detect`] left for [`ImageFeatures::render`]: segments found, first row.
     detected: Option<(usize, usize)>,
     /// The last image's line pixels (either class; 0 above its first row).
@@ -387,6 +388,24 @@ fn lsd_subsample_offset(scale: f64) -> f64 {
     0.5 * (0..n).map(|x| (x as f64 / scale).fract()).sum::<f64>() / n as f64
 }
 
+/// How finely the image stage looks for lines: a way to scale a frame's work down when the cores
+/// are taken.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Detail {
+    /// LSD at the configured scale (`lsd_scale`).
+    #[default]
+    Full = 0,
+    /// LSD at [`COARSE_LSD_SCALE`] of it.
+    Coarse = 1,
+}
+
+/// LSD's scale on a [`Detail::Coarse`] frame, relative to the configured one (0.8 → 0.5): the image
+/// stage p50 30.7 → 18.4 ms and the whole update 56.2 → 34.2 ms (`calib-update-bench --loops 2`).
+/// Every frame coarse, the generalisation matrix's drift runs err 0.488° against 0.439° (mean of
+/// its twelve rows), its no-drift runs less (docs/experiments.md): slightly coarser, for frames that
+/// would otherwise wait or be dropped.
+pub const COARSE_LSD_SCALE: f64 = 0.625;
+
 /// Rows the upper LSD band reaches past the split: enough that a line across it, whose upper segment
 /// stops a working row and a half short of the band's end, still meets the lower one.
 const BAND_OVERLAP_ROWS: usize = 4;
@@ -417,11 +436,16 @@ impl ImageFeatures {
             coarse_lut,
             fine_lut,
             segments: Vec::with_capacity(4096),
-            lsd: [
-                LineDetector::new(w, h / 2 + BAND_OVERLAP_ROWS, cfg_scale),
-                LineDetector::new(w, h.div_ceil(2), cfg_scale),
-            ],
-            lsd_offset: lsd_subsample_offset(cfg_scale),
+            lsd: [cfg_scale, cfg_scale * COARSE_LSD_SCALE].map(|scale| {
+                (
+                    [
+                        LineDetector::new(w, h / 2 + BAND_OVERLAP_ROWS, scale),
+                        LineDetector::new(w, h.div_ceil(2), scale),
+                    ],
+                    lsd_subsample_offset(scale),
+                )
+            }),
+            detail: Detail::Full,
             detected: None,
             undistort: None,
             prev_lines: vec![0; w * h],
@@ -446,6 +470,15 @@ impl ImageFeatures {
 
     pub fn config(&self) -> &ImageConfig {
         &self.cfg
+    }
+
+    /// The detail of the images detected from now on.
+    pub fn set_detail(&mut self, detail: Detail) {
+        self.detail = detail;
+    }
+
+    pub fn detail(&self) -> Detail {
+        self.detail
     }
 
     /// The kept segments of the last image, `[x1, y1, x2, y2]` in pixels.
@@ -525,7 +558,8 @@ impl ImageFeatures {
         let upper_rows = (split + BAND_OVERLAP_ROWS).min(rows);
         let gray = &self.gray[row_start * w..];
         let (upper, lower) = (&gray[..upper_rows * w], &gray[split * w..]);
-        let [lsd_upper, lsd_lower] = &mut self.lsd;
+        let ([lsd_upper, lsd_lower], off) = &mut self.lsd[self.detail as usize];
+        let off = *off as f32;
         let (found_upper, found_lower) = rayon::join(
             || lsd_upper.detect_band(upper, w, upper_rows, rows),
             || lsd_lower.detect_band(lower, w, rows - split, rows),
@@ -542,7 +576,6 @@ impl ImageFeatures {
         self.segments.clear();
         let b = self.cfg.border_px as f32;
         let (wf, hf) = (self.width as f32, self.height as f32);
-        let off = self.lsd_offset as f32;
         for (found, band_top) in bands {
             let band_top = band_top as f32;
             for s in found {
@@ -1329,13 +1362,20 @@ mod lsd_position {
                 img[(y * w + x) as usize] = 210;
             }
         }
-        for scale in [1.0, 0.8, 0.6] {
+        // Each configured scale, and the coarse detail of the default one (LSD at 0.5).
+        for (scale, detail) in [
+            (1.0, Detail::Full),
+            (0.8, Detail::Full),
+            (0.6, Detail::Full),
+            (0.8, Detail::Coarse),
+        ] {
             let cfg = ImageConfig {
                 lsd_scale: scale,
                 equalize: false,
                 ..ImageConfig::default()
             };
             let mut f = ImageFeatures::new(w, h, cfg);
+            f.set_detail(detail);
             let mut maps = ScoreMaps::new(w as usize, h as usize);
             let view = ImageView {
                 width: w,
@@ -1357,13 +1397,15 @@ mod lsd_position {
                 .filter(|s| (s[3] - s[1]).abs() < 1.0)
                 .map(|s| 0.5 * (s[1] + s[3]))
                 .collect();
-            eprintln!("scale {scale}: vertical x {vertical:?}, horizontal y {horizontal:?}");
+            eprintln!(
+                "scale {scale} {detail:?}: vertical x {vertical:?}, horizontal y {horizontal:?}"
+            );
             for (found, edges) in [(&vertical, [59.5f32, 179.5]), (&horizontal, [39.5, 119.5])] {
                 for e in edges {
                     let best = found.iter().map(|x| (x - e).abs()).fold(f32::MAX, f32::min);
                     assert!(
                         best < 0.1,
-                        "scale {scale}: nearest segment {best:.2} px from the edge at {e}"
+                        "scale {scale} {detail:?}: nearest segment {best:.2} px from the edge at {e}"
                     );
                 }
             }

@@ -29,7 +29,7 @@ pub use estimator::{
     LocalMapStatus, Prepared, SetError, UnknownKey, UpdateError, UpdateSource,
 };
 pub use geometry::{Intrinsics, Pose, PoseError};
-pub use image_features::{ImageStats, ImageView, PixelFormat};
+pub use image_features::{Detail, ImageStats, ImageView, PixelFormat};
 pub use lidar_features::{LidarStats, ScanView};
 
 /// The CPU lacks instruction-set extensions this build was compiled to use (on x86_64 the workspace
