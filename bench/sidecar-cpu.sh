@@ -7,6 +7,8 @@
 # usage: bench/sidecar-cpu.sh LOOPS [dev|val] [none|step|ramp] [budget|full]
 #   step: the mount turns 0.5° at frame 100; ramp: 0.1° per 10 s from frame 20 on;
 #   full: [daemon] cpu_budget = 0 (every frame judged); budget: the default.
+# env: LOAD=N runs N busy loops (`yes`) beside it for the replay; DAEMON=PATH measures another
+#   daemon binary (a build before); KEEP_OUT=1 keeps the run's folder.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 loops=${1:?LOOPS}; stretch=${2:-dev}; drift=${3:-none}; mode=${4:-budget}
@@ -33,7 +35,10 @@ PY
 conf=()
 if [ "$mode" = full ]; then printf '[daemon]\ncpu_budget = 0\n' > $out/full.toml; conf=(--config $out/full.toml); fi
 prefix=cpu$$
-target/release/calibrator-daemon --prefix $prefix --initial-extrinsic $drive --state $out/state \
+busy=()
+trap 'kill "${busy[@]}" 2> /dev/null || true' EXIT
+for _ in $(seq 1 "${LOAD:-0}"); do yes > /dev/null & busy+=($!); done
+"${DAEMON:-target/release/calibrator-daemon}" --prefix $prefix --initial-extrinsic $drive --state $out/state \
   --reset --latency-report $out/lat.json "${conf[@]}" 2> $out/daemon.log &
 daemon=$!
 target/release/extrinsics-listen --prefix $prefix --jsonl $out/ext.jsonl > /dev/null 2>&1 &
@@ -41,6 +46,7 @@ listener=$!
 sleep 0.5
 target/release/kitti-replay --prefix $prefix --kitti-raw $drive --loops $loops --rate 10 \
   --drift $out/drift.json 2> $out/replay.log
+if [ ${#busy[@]} -gt 0 ]; then kill "${busy[@]}"; busy=(); fi
 sleep 1
 read -r utime stime < <(awk '{print $14, $15}' /proc/$daemon/stat)
 kill -INT $daemon; wait $daemon; kill -INT $listener; wait $listener 2>/dev/null || true
@@ -56,6 +62,8 @@ print(json.dumps({
     "cpu": r.get("cpu"),
     "update_ms": {k: r["update"][k] for k in ("p50_ms", "p99_ms")},
     "frames_judged": c["frames_processed"], "frames_lidar_only": c["frames_lidar_only"],
+    "frames_coarse": c.get("frames_coarse"),
+    "frames_lost": {k: c[k] for k in ("dropped_under_pressure", "shed_late", "unpaired_scans")},
     "changes": c["accepted_updates"], "rss_max_mb": round(r["rss_max_kib"] / 1024),
     "mean_axis_error_deg": round(sum(sum(abs(x) for x in e) / 3 for e in errs) / max(1, len(errs)), 4),
 }, indent=1))

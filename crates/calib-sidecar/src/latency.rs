@@ -56,6 +56,9 @@ pub struct Counters {
     pub frames_lidar_only: u64,
     /// Of those, the frames that got the odometry alone (no line points).
     pub frames_odometry_only: u64,
+    /// Judged frames whose image stage ran at [`calib_core::Detail::Coarse`]: frames at full rate
+    /// were taking longer than the scans' interval (see [`crate::degrade`]).
+    pub frames_coarse: u64,
 }
 
 pub struct Latency {

@@ -4,6 +4,7 @@
 pub mod budget;
 pub mod camera_info;
 pub mod config;
+pub mod degrade;
 pub mod latency;
 pub mod pairing;
 pub mod shedding;

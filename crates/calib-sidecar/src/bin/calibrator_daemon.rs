@@ -25,7 +25,9 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use calib_core::geometry::{pose_from_row_major, pose_to_row_major};
-use calib_core::{CalibrationState, Estimator, EstimatorConfig, ImageView, PixelFormat, Pose};
+use calib_core::{
+    CalibrationState, Detail, Estimator, EstimatorConfig, ImageView, PixelFormat, Pose,
+};
 use calib_core::{ImageStats, LocalMapStatus, Prepared, ScanView, UpdateError};
 use calib_ipc::extrinsics::{ExtrinsicsPublisher, frame_name};
 use calib_ipc::sensors::{CameraSample, FrameSubscribers, ScanSample, SensorListeners, drain};
@@ -37,6 +39,7 @@ use calib_sidecar::camera_info::camera_of;
 use calib_sidecar::config::{
     DaemonConfig, read_config, read_initial_extrinsic, rig_defaults, rig_file_defaults,
 };
+use calib_sidecar::degrade::Degrader;
 use calib_sidecar::latency::{Counters, Latency, StageTimes, process_cpu_s};
 use calib_sidecar::pairing::{Inbox, Paired, Pairer, Stamped, Work};
 use calib_sidecar::shedding::Shedder;
@@ -83,7 +86,9 @@ struct Args {
     /// default 0.15): while the verdict says calibrated, every scan gets the LiDAR odometry (a
     /// mount that jumps is corrected on its own frame and brings back full rate), and the image
     /// stage and search run on as many frames as the budget pays for, at least every 2 s; a slow
-    /// drift is therefore corrected later than at full rate. 0: every frame in full.
+    /// drift is therefore corrected later than at full rate. 0: every frame in full. At full
+    /// rate, when judged frames take longer than the scans' interval (the cores taken), the image
+    /// stage runs coarser (LSD at 0.5) until it fits again; while calibrated it never does.
     #[arg(long)]
     config: Option<PathBuf>,
     /// Write per-stage latency percentiles and counters as JSON here on exit.
@@ -785,6 +790,7 @@ fn worker_loop(
     let mut accepted = ctx.accepted_before;
     let mut window: std::collections::VecDeque<u64> = std::collections::VecDeque::new();
     let mut budget = CpuBudget::new(ctx.dcfg.cpu_budget, ctx.ecfg.local_map_scans);
+    let mut degrader = Degrader::new();
     // Late joiners get the starting extrinsic before any frame arrives.
     out.publish(&ctx.publisher, counters);
     loop {
@@ -838,9 +844,12 @@ fn worker_loop(
         let Some(e) = est.as_mut() else {
             continue;
         };
+        let detail = degrader.detail(budget.steady());
+        e.set_image_detail(detail);
         let cpu_start = process_cpu_s();
         let (camera, scan_sample, t_start, image_done, prepared) = match pair {
             Some((camera, scan)) => {
+                degrader.scan(scan.user_header().capture_stamp_ns);
                 let t_start = now_ns();
                 let early = ahead.take().filter(|a| a.camera == camera_key(&camera));
                 let image_done = early.is_some();
@@ -1030,6 +1039,7 @@ fn worker_loop(
         drop((camera, scan_sample));
         let us = |a: u64, b: u64| b.saturating_sub(a) / 1000;
         shedder.record(us(t_start, t_pub), image_done);
+        degrader.record(us(sh.publish_stamp_ns, t_pub));
         latency.record(&StageTimes {
             wait_us: us(sh.publish_stamp_ns, t_start),
             features_us: us(t_start, t_feat),
@@ -1039,6 +1049,7 @@ fn worker_loop(
         });
         bump(counters, |c| {
             c.frames_processed += 1;
+            c.frames_coarse += u64::from(detail == Detail::Coarse);
             c.accepted_updates = accepted - ctx.accepted_before;
         });
         tracing::info!(
@@ -1048,6 +1059,7 @@ fn worker_loop(
             update = rep.update.map_or("none", |u| u.name()),
             miscalibrated = rep.miscalibrated,
             update_ms = format!("{:.1}", us(sh.publish_stamp_ns, t_pub) as f64 / 1e3),
+            coarse = detail == Detail::Coarse,
             "frame"
         );
         if rep.update.is_some() {
