@@ -4,8 +4,9 @@
 # /proc, and its own report, overall and once the budget applies), its update latency, the frames
 # it judged, and the mean per-axis error over frames >= 10 against the replay's truth.
 #
-# usage: bench/sidecar-cpu.sh LOOPS [dev|val] [none|step|ramp] [budget|full]
-#   step: the mount turns 0.5° at frame 100; ramp: 0.1° per 10 s from frame 20 on;
+# usage: bench/sidecar-cpu.sh LOOPS [dev|val] [none|step|ramp|paper] [budget|full]
+#   step: the mount turns 0.5° at frame 100; ramp: 0.1° per 10 s from frame 20 on; paper: the
+#   paper's protocol (seed 1: 1° about each axis and 5 cm at frame 0, then steps every 10 frames);
 #   full: [daemon] cpu_budget = 0 (every frame judged); budget: the default.
 # env: LOAD=N runs N busy loops (`yes`) beside it for the replay; DAEMON=PATH measures another
 #   daemon binary (a build before); KEEP_OUT=1 keeps the run's folder.
@@ -28,7 +29,7 @@ def rot(axis, deg):
     c, s, C = math.cos(a), math.sin(a), 1 - math.cos(a)
     return [c+x*x*C, x*y*C-z*s, x*z*C+y*s, 0, y*x*C+z*s, c+y*y*C, y*z*C-x*s, 0,
             z*x*C-y*s, z*y*C+x*s, c+z*z*C, 0, 0, 0, 0, 1]
-ev = {"none": [], "step": [{"frame": 100, "D": rot((0.3, 1, 0.2), 0.5)}],
+ev = {"none": [], "paper": [], "step": [{"frame": 100, "D": rot((0.3, 1, 0.2), 0.5)}],
       "ramp": [{"frame": f, "D": rot((1, 0.4, -0.3), 0.001 * f)} for f in range(20, n, 5)]}[kind]
 print(json.dumps({"events": ev}))
 PY
@@ -45,7 +46,7 @@ target/release/extrinsics-listen --prefix $prefix --jsonl $out/ext.jsonl > /dev/
 listener=$!
 sleep 0.5
 target/release/kitti-replay --prefix $prefix --kitti-raw $drive --loops $loops --rate 10 \
-  --drift $out/drift.json 2> $out/replay.log
+  $([ "$drift" = paper ] && echo --paper-drift 1 || echo --drift $out/drift.json) 2> $out/replay.log
 if [ ${#busy[@]} -gt 0 ]; then kill "${busy[@]}"; busy=(); fi
 sleep 1
 read -r utime stime < <(awk '{print $14, $15}' /proc/$daemon/stat)

@@ -477,10 +477,6 @@ impl ImageFeatures {
         self.detail = detail;
     }
 
-    pub fn detail(&self) -> Detail {
-        self.detail
-    }
-
     /// The kept segments of the last image, `[x1, y1, x2, y2]` in pixels.
     pub fn segments(&self) -> &[[f32; 4]] {
         &self.segments
