@@ -24,7 +24,8 @@ const MAX_INTERVAL_US: f64 = 1e6;
 pub struct Degrader {
     /// The scans' interval (µs), a running estimate.
     interval_us: Option<f64>,
-    last_capture_ns: Option<u64>,
+    /// The last scan seen: capture time (ns) and sequence number.
+    last: Option<(u64, u64)>,
     /// Scan published → extrinsic published (µs) of the judged frames at the current detail, a
     /// running estimate; restarted when the detail changes.
     took_us: Option<f64>,
@@ -36,17 +37,20 @@ impl Degrader {
         Self::default()
     }
 
-    /// A scan came, captured at `capture_ns`.
-    pub fn scan(&mut self, capture_ns: u64) {
-        if let Some(last) = self.last_capture_ns
-            && capture_ns > last
+    /// A scan came to the worker, captured at `capture_ns`, its sequence number `sequence`: the
+    /// time per sequence step, so that scans dropped on the way (under the very load this is for)
+    /// do not stretch the interval.
+    pub fn scan(&mut self, capture_ns: u64, sequence: u64) {
+        if let Some((t, seq)) = self.last
+            && capture_ns > t
+            && sequence > seq
         {
-            let dt = (capture_ns - last) as f64 / 1e3;
+            let dt = (capture_ns - t) as f64 / 1e3 / (sequence - seq) as f64;
             if dt <= MAX_INTERVAL_US {
                 self.interval_us = Some(ewma(self.interval_us, dt));
             }
         }
-        self.last_capture_ns = Some(capture_ns);
+        self.last = Some((capture_ns, sequence));
     }
 
     /// A judged frame took `took_us` from its scan's publication to its extrinsic's.
@@ -93,7 +97,7 @@ mod tests {
     ) -> Vec<Detail> {
         (start..start + n)
             .map(|f| {
-                d.scan(f * 100_000_000);
+                d.scan(f * 100_000_000, f);
                 let detail = d.detail(steady);
                 d.record(took(detail));
                 detail
@@ -140,7 +144,7 @@ mod tests {
     fn one_slow_frame_is_not_a_load() {
         let mut d = Degrader::new();
         run(&mut d, 0, 10, false, |_| 60_000);
-        d.scan(1_000_000_000);
+        d.scan(1_000_000_000, 10);
         assert_eq!(d.detail(false), Detail::Full);
         d.record(180_000);
         let next = run(&mut d, 11, 5, false, |_| 60_000);
@@ -157,13 +161,23 @@ mod tests {
     }
 
     #[test]
+    fn scans_dropped_on_the_way_do_not_stretch_the_interval() {
+        let mut d = Degrader::new();
+        // Every other scan reaches the worker.
+        for f in (0..20).step_by(2) {
+            d.scan(f * 100_000_000, f);
+        }
+        assert!((d.interval_us.unwrap() - 100_000.0).abs() < 1.0);
+    }
+
+    #[test]
     fn a_gap_in_the_input_is_not_its_rate() {
         let mut d = Degrader::new();
         run(&mut d, 0, 5, false, |_| 60_000);
-        // 5 s without scans (a pause, a replay seam), then the same 10 Hz.
-        d.scan(5_400_000_000);
+        // 5 s without scans (the sensor paused: its sequence goes on by one), then the same 10 Hz.
+        d.scan(5_400_000_000, 5);
         assert_eq!(d.detail(false), Detail::Full);
-        d.scan(5_500_000_000);
+        d.scan(5_500_000_000, 6);
         d.record(60_000);
         assert_eq!(d.detail(false), Detail::Full, "{:?}", d.interval_us);
         assert!((d.interval_us.unwrap() - 100_000.0).abs() < 1.0);

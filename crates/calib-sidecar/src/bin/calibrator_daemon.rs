@@ -849,7 +849,8 @@ fn worker_loop(
         let cpu_start = process_cpu_s();
         let (camera, scan_sample, t_start, image_done, prepared) = match pair {
             Some((camera, scan)) => {
-                degrader.scan(scan.user_header().capture_stamp_ns);
+                let h = scan.user_header();
+                degrader.scan(h.capture_stamp_ns, h.sequence);
                 let t_start = now_ns();
                 let early = ahead.take().filter(|a| a.camera == camera_key(&camera));
                 let image_done = early.is_some();
@@ -950,6 +951,8 @@ fn worker_loop(
                         continue;
                     }
                 };
+                let h = scan.user_header();
+                degrader.scan(h.capture_stamp_ns, h.sequence);
                 // Camera frame taken → its scan taken.
                 latency.record_lines_ahead(t_start.saturating_sub(t0) / 1000);
                 bump(counters, |c| c.images_prepared_ahead += 1);
