@@ -8,14 +8,14 @@
 
 use calib_core::Detail;
 
+// A quarter weight on the newest frame, as the shedder's: a load that comes or goes shows within a
+// few frames, and one slow frame does not.
+use crate::shedding::running_estimate;
+
 /// A coarse frame's update over a full one's: `calib-update-bench --loops 2`, total update p50
 /// 34.2 ms with `--set lsd_scale=0.5` against 56.2 ms. A coarse frame that takes less than this
 /// share of the interval leaves room for a full one.
 pub const COARSE_SHARE: f64 = 0.6;
-
-/// Weight of the newest frame in the running estimates: a quarter, so that a load that comes or goes
-/// shows within a few frames and one slow frame does not (as the shedder's).
-const NEWEST_WEIGHT: f64 = 0.25;
 
 /// Scans further apart than this are a gap in the input, not its rate.
 const MAX_INTERVAL_US: f64 = 1e6;
@@ -47,7 +47,7 @@ impl Degrader {
         {
             let dt = (capture_ns - t) as f64 / 1e3 / (sequence - seq) as f64;
             if dt <= MAX_INTERVAL_US {
-                self.interval_us = Some(ewma(self.interval_us, dt));
+                self.interval_us = Some(running_estimate(self.interval_us, dt));
             }
         }
         self.last = Some((capture_ns, sequence));
@@ -55,7 +55,7 @@ impl Degrader {
 
     /// A judged frame took `took_us` from its scan's publication to its extrinsic's.
     pub fn record(&mut self, took_us: u64) {
-        self.took_us = Some(ewma(self.took_us, took_us as f64));
+        self.took_us = Some(running_estimate(self.took_us, took_us as f64));
     }
 
     /// The detail of the next judged frame; `steady`: the budget applies (the verdict calibrated).
@@ -77,10 +77,6 @@ impl Degrader {
         }
         next
     }
-}
-
-fn ewma(old: Option<f64>, new: f64) -> f64 {
-    old.map_or(new, |o| o + NEWEST_WEIGHT * (new - o))
 }
 
 #[cfg(test)]

@@ -25,6 +25,12 @@ pub struct Shedder {
 /// that a load that comes or goes shows within a few frames and one slow frame does not.
 const NEWEST_WEIGHT: f64 = 0.25;
 
+/// `old` moved toward `new` by [`NEWEST_WEIGHT`]; `new` when there is no estimate yet. The
+/// daemon's per-frame time estimates (the shedder's, the degrader's) all run this way.
+pub fn running_estimate(old: Option<f64>, new: f64) -> f64 {
+    old.map_or(new, |o| o + NEWEST_WEIGHT * (new - o))
+}
+
 impl Shedder {
     pub fn new(deadline_ms: f64) -> Self {
         Shedder {
@@ -53,7 +59,7 @@ impl Shedder {
     pub fn record(&mut self, work_us: u64, image_done: bool) {
         let e = &mut self.expected_us[usize::from(image_done)];
         let w = work_us as f64;
-        *e = Some(e.map_or(w, |old| old + NEWEST_WEIGHT * (w - old)));
+        *e = Some(running_estimate(*e, w));
     }
 
     /// The running estimate of a frame's processing time on the path, in µs.
