@@ -25,7 +25,7 @@ pub struct Shedder {
 /// that a load that comes or goes shows within a few frames and one slow frame does not.
 const NEWEST_WEIGHT: f64 = 0.25;
 
-/// `old` moved toward `new` by [`NEWEST_WEIGHT`]; `new` when there is no estimate yet. The
+/// `old` moved toward `new` by a quarter of the difference; `new` when there is no estimate yet. The
 /// daemon's per-frame time estimates (the shedder's, the degrader's) all run this way.
 pub fn running_estimate(old: Option<f64>, new: f64) -> f64 {
     old.map_or(new, |o| o + NEWEST_WEIGHT * (new - o))
