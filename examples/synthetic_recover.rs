@@ -42,7 +42,7 @@ fn main() -> Result<()> {
         apply_drift(&mut f.scan, &t_calib, &d);
         let r = est.update(
             &f.image.view(),
-            &ScanView { points: &f.scan },
+            &ScanView::new(&f.scan),
             f.stamp_s,
             i as u64,
         )?;

@@ -59,7 +59,7 @@ pub fn run_rings(
         let r = est
             .update(
                 &fr.image.view(),
-                &ScanView { points: &fr.scan },
+                &ScanView::new(&fr.scan),
                 fr.stamp_s,
                 f as u64,
             )
@@ -215,6 +215,9 @@ pub enum ScanFiles {
     Pcd,
     /// Binary PCD with the points in a fixed random order: an unorganised cloud.
     ShuffledPcd,
+    /// The same, with a float32 `time` field as a Velodyne driver writes it (seconds from the
+    /// sweep's start; KITTI's HDL-64E turns clockwise at 10 Hz and faces forward half-way).
+    TimedShuffledPcd,
 }
 
 /// Frames `range` of a KITTI drive as a frames folder (`NNNNNNNNNN.png` + `.bin`/`.pcd`,
@@ -236,9 +239,10 @@ pub fn write_frames_dir(
             ScanFiles::Bin => {
                 std::fs::copy(&f.scan, out.join(format!("{}.bin", f.stem))).expect("copy bin");
             }
-            ScanFiles::Pcd | ScanFiles::ShuffledPcd => {
+            ScanFiles::Pcd | ScanFiles::ShuffledPcd | ScanFiles::TimedShuffledPcd => {
+                let timed = scans == ScanFiles::TimedShuffledPcd;
                 let mut order: Vec<usize> = (0..pts.len()).collect();
-                if scans == ScanFiles::ShuffledPcd {
+                if scans != ScanFiles::Pcd {
                     let mut s = 0x9E37_79B9_7F4A_7C15u64 ^ j as u64;
                     for i in (1..order.len()).rev() {
                         s = s
@@ -247,16 +251,27 @@ pub fn write_frames_dir(
                         order.swap(i, (s >> 33) as usize % (i + 1));
                     }
                 }
+                let (time_field, time_size, time_type, time_count) = if timed {
+                    (" time", " 4", " F", " 1")
+                } else {
+                    ("", "", "", "")
+                };
                 let mut bytes = format!(
-                    "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity\n\
-                     SIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\nWIDTH {n}\nHEIGHT 1\n\
+                    "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\n\
+                     FIELDS x y z intensity{time_field}\nSIZE 4 4 4 4{time_size}\n\
+                     TYPE F F F F{time_type}\nCOUNT 1 1 1 1{time_count}\nWIDTH {n}\nHEIGHT 1\n\
                      VIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n",
                     n = pts.len()
                 )
                 .into_bytes();
+                let omega = std::f32::consts::TAU * 10.0;
                 for &i in &order {
                     for v in pts[i] {
                         bytes.extend_from_slice(&v.to_le_bytes());
+                    }
+                    if timed {
+                        let t = 0.05 - pts[i][1].atan2(pts[i][0]) / omega;
+                        bytes.extend_from_slice(&t.to_le_bytes());
                     }
                 }
                 std::fs::write(out.join(format!("{}.pcd", f.stem)), bytes).expect("pcd");

@@ -133,6 +133,27 @@ fn a_distorted_camera_and_an_unorganised_cloud_at_rest() {
 }
 
 /// The summary's mean per-axis rotation error (degrees) of a report.
+/// `calib-eval` on a folder of frames with its rig, under the paper's drift (seed 1).
+fn eval_folder_paper_drift(
+    rig: &Path,
+    folder: &Path,
+    out: &Path,
+    extra: &[&str],
+) -> serde_json::Value {
+    let mut args = vec![
+        "--rig",
+        rig.to_str().expect("utf-8"),
+        "--frames-dir",
+        folder.to_str().expect("utf-8"),
+        "--paper-drift",
+        "1",
+        "--out",
+        out.to_str().expect("utf-8"),
+    ];
+    args.extend_from_slice(extra);
+    eval(&args)
+}
+
 fn mean_err(r: &serde_json::Value) -> f64 {
     r["summary"]["rot_mean_deg"].as_f64().expect("summary")
 }
@@ -162,16 +183,7 @@ fn kitti_frames_as_a_folder_in_scan_order_and_shuffled() {
         let folder = dir.join(format!("frames-{name}"));
         let rig = write_frames_dir(&drive, &folder, 0..36, scans);
         let out = dir.join(name);
-        let r = eval(&[
-            "--rig",
-            rig.to_str().expect("utf-8"),
-            "--frames-dir",
-            folder.to_str().expect("utf-8"),
-            "--paper-drift",
-            "1",
-            "--out",
-            out.to_str().expect("utf-8"),
-        ]);
+        let r = eval_folder_paper_drift(&rig, &folder, &out, &[]);
         let diff = frames(&base)
             .iter()
             .zip(frames(&r))
@@ -190,18 +202,7 @@ fn kitti_frames_as_a_folder_in_scan_order_and_shuffled() {
             // The same shuffled clouds on the grid their points have (the k-d tree's spacing, no
             // beams): measured 0.064.
             let grid_out = dir.join("grid");
-            let g = eval(&[
-                "--rig",
-                rig.to_str().expect("utf-8"),
-                "--frames-dir",
-                folder.to_str().expect("utf-8"),
-                "--paper-drift",
-                "1",
-                "--set",
-                "ring_grid=1",
-                "--out",
-                grid_out.to_str().expect("utf-8"),
-            ]);
+            let g = eval_folder_paper_drift(&rig, &folder, &grid_out, &["--set", "ring_grid=1"]);
             eprintln!("shuffled, grid: mean {:.3} deg", mean_err(&g));
             assert!((mean_err(&g) - mean_err(&base)).abs() < 0.05, "grid");
         } else {
@@ -211,4 +212,41 @@ fn kitti_frames_as_a_folder_in_scan_order_and_shuffled() {
             );
         }
     }
+}
+
+/// KITTI frames 0–35 as shuffled PCDs with a Velodyne driver's per-point `time` field, under the
+/// paper's drift: the times de-skew the sweep, so a configuration that claims the wrong sweep
+/// direction changes nothing, while without the times it de-skews the sweep the wrong way.
+#[test]
+fn per_point_times_in_a_pcd_deskew_without_a_sweep_model() {
+    let drive = kitti_drive();
+    let dir = scratch("timed-folder");
+    let run = |scans: ScanFiles, name: &str, extra: &[&str]| {
+        let folder = dir.join(format!("frames-{name}"));
+        let out = dir.join(format!("{name}-{}", extra.len()));
+        let rig = if folder.join("rig.json").is_file() {
+            folder.join("rig.json")
+        } else {
+            write_frames_dir(&drive, &folder, 0..36, scans)
+        };
+        eval_folder_paper_drift(&rig, &folder, &out, extra)
+    };
+    let wrong = ["--set", "sweep_clockwise=0"];
+    let untimed = run(ScanFiles::ShuffledPcd, "untimed", &[]);
+    let timed_wrong = run(ScanFiles::TimedShuffledPcd, "timed", &wrong);
+    let untimed_wrong = run(ScanFiles::ShuffledPcd, "untimed", &wrong);
+    let (a, b, c) = (
+        mean_err(&untimed),
+        mean_err(&timed_wrong),
+        mean_err(&untimed_wrong),
+    );
+    eprintln!(
+        "shuffled: sweep model {a:.3} deg; times, wrong model {b:.3} deg; no times, wrong model \
+         {c:.3} deg"
+    );
+    assert!((b - a).abs() < 0.03, "times: {b} against {a}");
+    assert!(
+        c > a + 0.05,
+        "the wrong model without times: {c} against {a}"
+    );
 }

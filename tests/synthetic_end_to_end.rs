@@ -104,7 +104,7 @@ fn merged_scans(skip: usize) -> Vec<usize> {
             let r = est
                 .update(
                     &fr.image.view(),
-                    &calib_core::ScanView { points: &fr.scan },
+                    &calib_core::ScanView::new(&fr.scan),
                     fr.stamp_s,
                     f as u64,
                 )

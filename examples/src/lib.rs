@@ -9,7 +9,7 @@ pub fn feed(est: &mut Estimator, source: &FrameSource, j: usize) -> Result<Frame
     let f = source.load(j)?;
     Ok(est.update(
         &f.image.view(),
-        &ScanView { points: &f.scan },
+        &ScanView::new(&f.scan),
         f.stamp_s,
         j as u64,
     )?)

@@ -85,7 +85,7 @@ fn main() -> Result<()> {
     let us = |t: Instant| t.elapsed().as_micros() as u64;
     for f in 0..total_frames {
         let frame = &frames[f % frames.len()];
-        let scan = ScanView { points: &scans[f] };
+        let scan = ScanView::new(&scans[f]);
         let t = Instant::now();
         let image = staged.prepare_image(&frame.image.view())?;
         h_img.record(us(t))?;

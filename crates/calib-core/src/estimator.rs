@@ -1039,7 +1039,7 @@ mod tests {
                 },
                 data: v.data,
             };
-            est.update(&image, &ScanView { points: &fr.scan }, fr.stamp_s, f as u64)
+            est.update(&image, &ScanView::new(&fr.scan), fr.stamp_s, f as u64)
                 .expect("valid frame");
         }
         (est, truth)

@@ -12,6 +12,20 @@ use crate::geometry::{Intrinsics, Pose, Projection};
 #[derive(Clone, Copy, Debug)]
 pub struct ScanView<'a> {
     pub points: &'a [[f32; 4]],
+    /// When each point was measured (seconds, any origin: only differences count), one per point,
+    /// as drivers record it (Ouster `t`, Velodyne `time`, Hesai `timestamp`). With them the de-skew
+    /// needs no sweep model ([`LidarFeatures::extract`]).
+    pub times: Option<&'a [f32]>,
+}
+
+impl<'a> ScanView<'a> {
+    /// A scan without per-point times: the de-skew models the sweep.
+    pub fn new(points: &'a [[f32; 4]]) -> Self {
+        ScanView {
+            points,
+            times: None,
+        }
+    }
 }
 
 /// How each point's ring (range-image row) is found.
@@ -226,6 +240,10 @@ impl PointsSoA {
 pub struct LineCloud {
     pub horizontal: PointsSoA,
     pub vertical: PointsSoA,
+    /// One per point of `horizontal` / `vertical` when the scan had per-point times, else empty:
+    /// when it was measured, seconds after the sensor faced the image's centre columns.
+    pub horizontal_dt: Vec<f32>,
+    pub vertical_dt: Vec<f32>,
 }
 
 impl LineCloud {
@@ -233,11 +251,15 @@ impl LineCloud {
         LineCloud {
             horizontal: PointsSoA::with_capacity(n),
             vertical: PointsSoA::with_capacity(n),
+            horizontal_dt: Vec::with_capacity(n),
+            vertical_dt: Vec::with_capacity(n),
         }
     }
     pub fn clear(&mut self) {
         self.horizontal.clear();
         self.vertical.clear();
+        self.horizontal_dt.clear();
+        self.vertical_dt.clear();
     }
     pub fn len(&self) -> usize {
         self.horizontal.len() + self.vertical.len()
@@ -269,6 +291,8 @@ pub enum ScanError {
     Empty,
     /// Point `index` has a non-finite coordinate.
     NonFinite { index: usize },
+    /// The per-point times are not one per point, or one is not finite.
+    Times { times: usize, points: usize },
 }
 
 impl std::fmt::Display for ScanError {
@@ -278,6 +302,10 @@ impl std::fmt::Display for ScanError {
             ScanError::NonFinite { index } => {
                 write!(f, "point {index} has a non-finite coordinate")
             }
+            ScanError::Times { times, points } => write!(
+                f,
+                "{times} per-point times for {points} points (one finite time a point expected)"
+            ),
         }
     }
 }
@@ -339,6 +367,8 @@ pub struct LidarFeatures {
     beams: Beams,
     /// The angular grid of clouds with neither scan order nor beams, once measured.
     grid: Option<crate::spacing::AngularGrid>,
+    /// The times of a timed scan's points in the image's centre columns (see `extract`).
+    centre_times: Vec<f32>,
 }
 
 /// Candidate kinds by the side their background lies on: the ring above / below (horizontal line
@@ -372,6 +402,7 @@ impl LidarFeatures {
             ring_spacing: 0.007,
             beams: Beams::new(),
             grid: None,
+            centre_times: Vec::with_capacity(max_points),
         }
     }
 
@@ -384,6 +415,8 @@ impl LidarFeatures {
     /// `trigger_azimuth`), while the sensor moved by `motion` per `period_s`. At 10 m/s the uncorrected
     /// shift reaches 0.4° at the image border for points 10 m away, and it is the same sign on both
     /// sides: it looks like a yaw error. `motion` maps points of this scan into the previous scan's frame.
+    /// A cloud with per-point times ([`LineCloud::horizontal_dt`]) takes `δt` from them instead: no
+    /// sweep model, so any direction, rate or scan pattern.
     pub fn deskew(
         &self,
         out: &mut LineCloud,
@@ -398,16 +431,26 @@ impl LidarFeatures {
             return;
         }
         let omega = std::f64::consts::TAU * rate_hz;
-        for cloud in [&mut out.horizontal, &mut out.vertical] {
+        for (cloud, timed) in [
+            (&mut out.horizontal, &out.horizontal_dt),
+            (&mut out.vertical, &out.vertical_dt),
+        ] {
+            let timed = (timed.len() == cloud.len()).then_some(timed);
             for i in 0..cloud.len() {
                 let (x, y, z) = (cloud.x[i] as f64, cloud.y[i] as f64, cloud.z[i] as f64);
-                let mut d = y.atan2(x) - trigger_azimuth as f64;
-                d = (d + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
-                    - std::f64::consts::PI;
-                let dt = match self.cfg.sweep {
-                    Sweep::Clockwise => -d / omega,
-                    Sweep::CounterClockwise => d / omega,
-                } - self.cfg.image_delay_s;
+                let measured = match timed {
+                    Some(dt) => dt[i] as f64,
+                    None => {
+                        let mut d = y.atan2(x) - trigger_azimuth as f64;
+                        d = (d + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+                            - std::f64::consts::PI;
+                        match self.cfg.sweep {
+                            Sweep::Clockwise => -d / omega,
+                            Sweep::CounterClockwise => d / omega,
+                        }
+                    }
+                };
+                let dt = measured - self.cfg.image_delay_s;
                 // The pose at time dt relative to the trigger: exp(dt·ξ) with ξ the velocity twist.
                 let rot = nalgebra::UnitQuaternion::from_scaled_axis(w * dt);
                 let p = rot * nalgebra::Vector3::new(x, y, z) + v * dt;
@@ -418,10 +461,18 @@ impl LidarFeatures {
         }
     }
 
-    /// Check a scan: every coordinate finite, at least one point.
+    /// Check a scan: every coordinate finite, at least one point, a finite time a point if any.
     pub fn validate(scan: &ScanView<'_>) -> Result<(), ScanError> {
         if scan.points.is_empty() {
             return Err(ScanError::Empty);
+        }
+        if let Some(t) = scan.times
+            && (t.len() != scan.points.len() || t.iter().any(|t| !t.is_finite()))
+        {
+            return Err(ScanError::Times {
+                times: t.len(),
+                points: scan.points.len(),
+            });
         }
         for (i, p) in scan.points.iter().enumerate() {
             if !(p[0].is_finite() && p[1].is_finite() && p[2].is_finite()) {
@@ -432,6 +483,9 @@ impl LidarFeatures {
     }
 
     /// Extract line points of `scan` that project into the camera under `t_cam_lidar`, into `out`.
+    /// With per-point times, each line point keeps its time after the median time of the points in
+    /// the image's centre tenth of columns: when a spinning LiDAR faced the camera (within 0.5 ms
+    /// at 10 Hz and an 80° view), the middle of a solid-state LiDAR's pattern.
     pub fn extract(
         &mut self,
         scan: &ScanView<'_>,
@@ -460,6 +514,9 @@ impl LidarFeatures {
         self.kind[..ncells].fill(0);
         self.label[..ncells].fill(NONE);
         let two_pi = std::f32::consts::TAU;
+        let times = scan.times.filter(|t| t.len() >= pts.len());
+        self.centre_times.clear();
+        let centre_half = 0.05 * wf;
         for (i, p) in pts.iter().enumerate() {
             let (x, y, z) = (p[0], p[1], p[2]);
             if !(x.is_finite() && y.is_finite() && z.is_finite()) {
@@ -481,6 +538,11 @@ impl LidarFeatures {
                 continue;
             }
             stats.in_view += 1;
+            if let Some(t) = times
+                && (u - k.cx as f32).abs() <= centre_half
+            {
+                self.centre_times.push(t[i]);
+            }
             let row = self.ring_rank[self.ring_of[i] as usize] as usize;
             let az = y.atan2(x);
             let col =
@@ -493,8 +555,21 @@ impl LidarFeatures {
         }
         self.detect_candidates(rings, cols, &mut stats);
         self.filter_isolated(pts, rings, cols, &mut stats);
-        self.cluster_and_emit(pts, rings, cols, &proj, out, &mut stats);
+        let timing = times.and_then(|t| Some((t, self.centre_time()?)));
+        self.cluster_and_emit(pts, timing, rings, cols, &proj, out, &mut stats);
         stats
+    }
+
+    /// The median of `centre_times` (`None`: no point in the centre columns).
+    fn centre_time(&mut self) -> Option<f32> {
+        let n = self.centre_times.len();
+        if n == 0 {
+            return None;
+        }
+        let (_, &mut mid, _) = self
+            .centre_times
+            .select_nth_unstable_by(n / 2, f32::total_cmp);
+        Some(mid)
     }
 
     /// Rings from the scan order (or elevation); fills `ring_of` and `ring_rank` (row of each ring,
@@ -866,9 +941,11 @@ impl LidarFeatures {
     /// Each kept point is moved half-way (in angle) towards its background neighbour, at its own range:
     /// the silhouette lies between the last return on the object and the first one past it, so the raw
     /// foreground point sits on average half a ring (0.2° on an HDL-64) inside the object.
+    #[allow(clippy::too_many_arguments)]
     fn cluster_and_emit(
         &mut self,
         pts: &[[f32; 4]],
+        timing: Option<(&[f32], f32)>,
         rings: usize,
         cols: usize,
         proj: &Projection,
@@ -973,14 +1050,15 @@ impl LidarFeatures {
                 {
                     continue;
                 }
-                let dst = if side & KIND_H != 0 {
-                    &mut out.horizontal
+                let (dst, dst_dt) = if side & KIND_H != 0 {
+                    (&mut out.horizontal, &mut out.horizontal_dt)
                 } else {
-                    &mut out.vertical
+                    (&mut out.vertical, &mut out.vertical_dt)
                 };
                 let line = dst.lines;
                 for &c in &self.members {
-                    let p = pts[self.cell[c as usize] as usize];
+                    let i = self.cell[c as usize] as usize;
+                    let p = pts[i];
                     let bg = self.background[c as usize];
                     let (q, w) = if bg == NONE {
                         ([p[0], p[1], p[2]], 1.0)
@@ -993,7 +1071,11 @@ impl LidarFeatures {
                             jump_weight(jump, self.cfg.full_weight_jump_m),
                         )
                     };
-                    dst.push_on_line(q, w, line);
+                    if dst.push_on_line(q, w, line)
+                        && let Some((t, t0)) = timing
+                    {
+                        dst_dt.push(t[i] - t0);
+                    }
                 }
             }
         }

@@ -21,7 +21,7 @@ fn every_way_of_running_the_feature_stages_gives_the_same_estimates() {
     for i in 0..12 {
         let f = world.frame(i);
         let image = f.image.view();
-        let scan = ScanView { points: &f.scan };
+        let scan = ScanView::new(&f.scan);
         let a = together
             .update(&image, &scan, f.stamp_s, i as u64)
             .expect("frame");
@@ -71,7 +71,7 @@ fn maps_without_detected_lines_are_refused() {
     );
     let f = world.frame(0);
     let err = est
-        .prepare_detected(&ScanView { points: &f.scan }, f.stamp_s)
+        .prepare_detected(&ScanView::new(&f.scan), f.stamp_s)
         .expect_err("no lines were detected");
     assert!(err.to_string().contains("no image detected"), "{err}");
 }
@@ -108,7 +108,7 @@ fn the_odometry_then_the_lines_is_the_lidar_stage() {
                 (p[0], p[1]) = (c * x + s * y, -s * x + c * y);
             }
         }
-        let scan = ScanView { points: &f.scan };
+        let scan = ScanView::new(&f.scan);
         let a = whole.prepare_lidar(&scan, f.stamp_s).expect("scan");
         let status = split.prepare_odometry(&scan, f.stamp_s).expect("scan");
         let (am, bm) = (motion(&a.1), motion(&status));
@@ -148,11 +148,11 @@ fn the_odometry_then_the_lines_is_the_lidar_stage() {
     }
     // A frame with the odometry alone: the next frame merges one scan fewer.
     let f = world.frame(7);
-    let scan = ScanView { points: &f.scan };
+    let scan = ScanView::new(&f.scan);
     whole.prepare_lidar(&scan, f.stamp_s).expect("scan");
     split.prepare_odometry(&scan, f.stamp_s).expect("scan");
     let f = world.frame(8);
-    let scan = ScanView { points: &f.scan };
+    let scan = ScanView::new(&f.scan);
     let merged = |s: LocalMapStatus| match s {
         LocalMapStatus::Registered { scans, .. } => scans,
         LocalMapStatus::Reset(_) => 0,

@@ -44,12 +44,7 @@ fn line_points_land_on_image_lines_for_any_ring_count() {
         let k = world.intrinsics;
         let mut lidar = LidarFeatures::new(LidarConfig::default(), 300_000);
         let mut lines = LineCloud::with_capacity(50_000);
-        let stats = lidar.extract(
-            &ScanView { points: &f.scan },
-            &k,
-            &world.t_cam_lidar,
-            &mut lines,
-        );
+        let stats = lidar.extract(&ScanView::new(&f.scan), &k, &world.t_cam_lidar, &mut lines);
         assert_eq!(stats.rings, rings, "ring count from the scan order");
         assert!(
             lines.horizontal.len() > 30 && lines.vertical.len() > 20,
@@ -106,7 +101,7 @@ fn confidence_separates_calibrated_from_miscalibrated() {
         last = Some(
             est.update(
                 &f.image.view(),
-                &ScanView { points: &f.scan },
+                &ScanView::new(&f.scan),
                 f.stamp_s,
                 i as u64,
             )
@@ -150,7 +145,7 @@ fn confidence_separates_calibrated_from_miscalibrated() {
         let r = est2
             .update(
                 &f.image.view(),
-                &ScanView { points: &f.scan },
+                &ScanView::new(&f.scan),
                 f.stamp_s,
                 i as u64,
             )
@@ -187,7 +182,7 @@ fn featureless_frames_publish_nothing_and_say_why() {
         data: &blank,
     };
     let r = est
-        .update(&view, &ScanView { points: &f.scan }, 0.0, 0)
+        .update(&view, &ScanView::new(&f.scan), 0.0, 0)
         .expect("valid input");
     assert_eq!(r.state, calib_core::CalibrationState::Featureless);
     assert!(r.update.is_none());
@@ -206,7 +201,7 @@ fn featureless_frames_publish_nothing_and_say_why() {
         })
         .collect();
     let r = est
-        .update(&f.image.view(), &ScanView { points: &sphere }, 0.1, 1)
+        .update(&f.image.view(), &ScanView::new(&sphere), 0.1, 1)
         .expect("valid input");
     assert_eq!(r.state, calib_core::CalibrationState::Featureless);
     assert_eq!(r.points_h + r.points_v, 0);
@@ -227,7 +222,7 @@ fn time_going_backwards_resets_the_local_map() {
         status.push(
             est.update(
                 &f.image.view(),
-                &ScanView { points: &f.scan },
+                &ScanView::new(&f.scan),
                 stamp,
                 status.len() as u64,
             )
@@ -274,16 +269,16 @@ fn invalid_scans_are_refused_without_changing_state() {
     let mut bad = f.scan.clone();
     bad[7][1] = f32::NAN;
     let e = est
-        .update(&f.image.view(), &ScanView { points: &bad }, 0.0, 0)
+        .update(&f.image.view(), &ScanView::new(&bad), 0.0, 0)
         .unwrap_err();
     assert!(e.to_string().contains("point 7"), "{e}");
     assert!(
-        est.update(&f.image.view(), &ScanView { points: &[] }, 0.0, 0)
+        est.update(&f.image.view(), &ScanView::new(&[]), 0.0, 0)
             .is_err()
     );
     // Nothing was ingested: the next good frame is still the first scan.
     let r = est
-        .update(&f.image.view(), &ScanView { points: &f.scan }, 0.0, 0)
+        .update(&f.image.view(), &ScanView::new(&f.scan), 0.0, 0)
         .expect("good frame");
     assert_eq!(
         r.local_map,
@@ -311,7 +306,7 @@ fn statuses_with_a_mount_step(
             }
             est.update(
                 &f.image.view(),
-                &ScanView { points: &scan },
+                &ScanView::new(&scan),
                 i as f64 * 0.1,
                 n as u64,
             )

@@ -63,7 +63,7 @@ fn run_frames() {
         let image = est.prepare_image(&f.image.view()).expect("image");
         let a1 = ALLOCS.load(Ordering::Relaxed);
         let (lidar, local_map) = est
-            .prepare_lidar(&ScanView { points: &f.scan }, f.stamp_s)
+            .prepare_lidar(&ScanView::new(&f.scan), f.stamp_s)
             .expect("scan");
         let a2 = ALLOCS.load(Ordering::Relaxed);
         let rep = est.search(

@@ -165,8 +165,8 @@ impl Bag {
         })
     }
 
-    /// Frame `j`'s image and scan (in the LiDAR stage's scan order).
-    pub fn load(&self, j: usize) -> Result<(FrameImage, Vec<[f32; 4]>), ReadError> {
+    /// Frame `j`'s image, scan (in the LiDAR stage's scan order) and the scan's per-point times.
+    pub fn load(&self, j: usize) -> Result<(FrameImage, crate::pcd::TimedScan), ReadError> {
         let f = &self.frames[j];
         let image = self.with_message(&f.image, |data| {
             if self.compressed {
@@ -691,7 +691,7 @@ mod tests {
         let idx: Vec<usize> = bag.frames.iter().map(|f| f.cloud_index).collect();
         assert_eq!(idx, vec![0, 2]);
         assert!((bag.frames[1].stamp_s - 0.2).abs() < 1e-12);
-        let (image, scan) = bag.load(1).unwrap();
+        let (image, (scan, _)) = bag.load(1).unwrap();
         assert_eq!(image.data, frame_image(2).data);
         assert_eq!(scan, vec![[2.0, 2.0, 3.0, 0.5]; 5]);
         // The .mcap file alone reads the same.

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use crate::error::ReadError;
 use crate::kitti::{Image, read_velodyne_bin};
-use crate::pcd::read_pcd;
+use crate::pcd::{TimedScan, read_pcd};
 use crate::rig::Rig;
 
 #[derive(Clone, Debug)]
@@ -110,8 +110,8 @@ impl FramesDir {
         })
     }
 
-    /// Frame `j`'s image and scan (in the order the LiDAR stage reads rings from).
-    pub fn load(&self, j: usize) -> Result<(Image, Vec<[f32; 4]>), ReadError> {
+    /// Frame `j`'s image, its scan and the scan's per-point times (a PCD with a time field).
+    pub fn load(&self, j: usize) -> Result<(Image, TimedScan), ReadError> {
         let f = &self.frames[j];
         let image = read_image(&f.image)?;
         let k = self.rig.camera.k;
@@ -128,12 +128,12 @@ impl FramesDir {
             .scan
             .extension()
             .is_some_and(|e| e.eq_ignore_ascii_case("pcd"));
-        let scan = if is_pcd {
+        let (scan, times) = if is_pcd {
             read_pcd(&f.scan)?.into_scan_order()
         } else {
-            read_velodyne_bin(&f.scan)?
+            (read_velodyne_bin(&f.scan)?, None)
         };
-        Ok((image, scan))
+        Ok((image, (scan, times)))
     }
 }
 
@@ -233,7 +233,8 @@ mod tests {
         let stems: Vec<_> = f.frames.iter().map(|f| f.stem.as_str()).collect();
         assert_eq!(stems, ["a", "b"]);
         assert_eq!((f.frames[0].stamp_s, f.frames[1].stamp_s), (0.0, 0.1));
-        let (img, pts) = f.load(1).unwrap();
+        let (img, (pts, times)) = f.load(1).unwrap();
+        assert!(times.is_none());
         assert_eq!((img.width, img.height, pts.len()), (64, 48, 5));
         assert_eq!(img.format, calib_core::PixelFormat::Rgb8);
         // A decoded JPEG is close to its colour, not equal.

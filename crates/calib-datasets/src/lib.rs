@@ -19,7 +19,7 @@ pub use drift::{Drift, DriftTransform, apply_drift};
 pub use error::ReadError;
 pub use frames_dir::FramesDir;
 pub use kitti::{Calibration, Image, RawDrive};
-pub use pcd::{Cloud, read_pcd};
+pub use pcd::{Cloud, TimedScan, read_pcd};
 pub use rig::Rig;
 pub use rings::{keep_rings, kept_ring_indices};
 pub use source::{Frame, FrameSource, KITTI_IMAGE_DELAY_S, SourceError, parse_frame_range};

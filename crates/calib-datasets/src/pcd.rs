@@ -16,6 +16,10 @@ pub struct Cloud {
     pub time_s: Option<Vec<f64>>,
 }
 
+/// A scan's points in the LiDAR stage's order, and when each was measured (seconds after the
+/// earliest) when the source records it.
+pub type TimedScan = (Vec<[f32; 4]>, Option<Vec<f32>>);
+
 /// Names drivers give the per-point time (Ouster `t` in ns; Velodyne `time`, Hesai `timestamp`, in s).
 pub(crate) const TIME_FIELDS: [&str; 3] = ["time", "timestamp", "t"];
 
@@ -108,18 +112,26 @@ fn first_value(f: &Field) -> f64 {
 
 impl Cloud {
     /// The points in the order the LiDAR stage reads rings from: ring by ring, each in its sweep
-    /// order (time when the file has it, else ascending azimuth, as KITTI's files). A cloud without
-    /// a ring field is left as it is: the stage finds its beams from elevation.
-    pub fn into_scan_order(self) -> Vec<[f32; 4]> {
+    /// order (time when the file has it, else ascending azimuth, as KITTI's files), and their times
+    /// when the file has them. A cloud without a ring field is left as it is: the stage finds its
+    /// beams from elevation.
+    pub fn into_scan_order(self) -> TimedScan {
+        let times = self.time_s.as_deref().map(relative_times);
         let Some(ring) = &self.ring else {
-            return self.points;
+            return (self.points, times);
         };
         let azimuth: Vec<f32> = self.points.iter().map(|p| p[1].atan2(p[0])).collect();
-        scan_order(ring, self.time_s.as_deref(), &azimuth)
-            .into_iter()
-            .map(|i| self.points[i])
-            .collect()
+        let order = scan_order(ring, self.time_s.as_deref(), &azimuth);
+        let times = times.map(|t| order.iter().map(|&i| t[i]).collect());
+        (order.into_iter().map(|i| self.points[i]).collect(), times)
     }
+}
+
+/// Times as `f32` seconds after the earliest: an absolute stamp (Hesai's, 1.7e9 s) keeps its
+/// microseconds only as a difference.
+pub fn relative_times(t: &[f64]) -> Vec<f32> {
+    let t0 = t.iter().copied().fold(f64::INFINITY, f64::min);
+    t.iter().map(|&t| (t - t0) as f32).collect()
 }
 
 /// The indices of a cloud's points ring by ring, each ring in its sweep order: by time when there
@@ -261,9 +273,16 @@ mod tests {
         let d = tmpdir("order");
         let ascii = ascii_pcd();
         let cloud = read_pcd(&write(&d, "o.pcd", ascii.as_bytes())).unwrap();
-        let order = cloud.into_scan_order();
+        let (order, times) = cloud.into_scan_order();
         assert_eq!(order[0][0], -3.0);
         assert_eq!(order[1][0], 10.0);
         assert_eq!(order[2][0], 1.5);
+        // The times follow their points, from the earliest on.
+        let t = times.unwrap();
+        let near = |a: f32, b: f32| (a - b).abs() < 1e-6;
+        assert!(t[0] == 0.0 && near(t[1], 0.01) && near(t[2], 0.04), "{t:?}");
+        // An absolute stamp keeps its microseconds.
+        let t = relative_times(&[1.7e9 + 0.05, 1.7e9 + 0.01]);
+        assert!(near(t[0], 0.04) && t[1] == 0.0, "{t:?}");
     }
 }

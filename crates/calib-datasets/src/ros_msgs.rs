@@ -547,8 +547,8 @@ impl CloudLayout {
 }
 
 impl<D: AsRef<[u8]>> PointCloud2<D> {
-    /// The cloud in the LiDAR stage's scan order.
-    pub fn to_scan(&self) -> Result<Vec<[f32; 4]>, MsgError> {
+    /// The cloud in the LiDAR stage's scan order, and its points' times when it has them.
+    pub fn to_scan(&self) -> Result<crate::pcd::TimedScan, MsgError> {
         let layout = CloudLayout::new(self)?;
         Ok(layout.cloud(self.data.as_ref()).into_scan_order())
     }
@@ -635,7 +635,7 @@ mod tests {
         let bytes = encode(&xyzi_cloud(header(), &pts));
         let m: PointCloud2<&[u8]> = decode(&bytes).unwrap();
         assert_eq!(m.header, header());
-        assert_eq!(m.to_scan().unwrap(), pts);
+        assert_eq!(m.to_scan().unwrap(), (pts, None));
     }
 
     #[test]
@@ -678,11 +678,13 @@ mod tests {
             data,
             is_dense: true,
         };
-        let scan = m.to_scan().unwrap();
+        let (scan, times) = m.to_scan().unwrap();
         assert_eq!(
             scan.iter().map(|p| p[0]).collect::<Vec<_>>(),
             vec![3.0, 2.0, 1.0]
         );
+        // The times follow their points, seconds after the earliest.
+        assert_eq!(times, Some(vec![1e-6, 2e-6, 0.0]));
         let cloud = CloudLayout::new(&m).unwrap().cloud(&m.data);
         assert!((cloud.time_s.unwrap()[1] - 2e-6).abs() < 1e-15);
     }

@@ -22,7 +22,20 @@ pub struct Frame {
     pub source: String,
     pub image: Image,
     pub scan: Vec<[f32; 4]>,
+    /// When each point of `scan` was measured (seconds after the earliest), when the source has it.
+    pub times: Option<Vec<f32>>,
     pub stamp_s: f64,
+}
+
+impl Frame {
+    /// Keep every `keep`-th ring of the scan (see [`crate::kept_ring_indices`]), and their times.
+    pub fn keep_rings(&mut self, keep: usize) {
+        let kept = crate::kept_ring_indices(self.scan.len(), |i| self.scan[i], keep);
+        self.scan = kept.iter().map(|&i| self.scan[i as usize]).collect();
+        if let Some(t) = &self.times {
+            self.times = Some(kept.iter().map(|&i| t[i as usize]).collect());
+        }
+    }
 }
 
 /// Where frames come from.
@@ -272,24 +285,27 @@ impl FrameSource {
                     source: self.frame_name(j),
                     image,
                     scan,
+                    times: None,
                     stamp_s: f.stamp_s,
                 })
             }
             FrameSource::Folder(d) => {
-                let (image, scan) = d.load(j)?;
+                let (image, (scan, times)) = d.load(j)?;
                 Ok(Frame {
                     source: self.frame_name(j),
                     image,
                     scan,
+                    times,
                     stamp_s: d.frames[j].stamp_s,
                 })
             }
             FrameSource::Bag { bag, .. } => {
-                let (image, scan) = bag.load(j)?;
+                let (image, (scan, times)) = bag.load(j)?;
                 Ok(Frame {
                     source: self.frame_name(j),
                     image,
                     scan,
+                    times,
                     stamp_s: bag.frames[j].stamp_s,
                 })
             }
@@ -299,6 +315,7 @@ impl FrameSource {
                     source: self.frame_name(j),
                     image: f.image,
                     scan: f.scan,
+                    times: None,
                     stamp_s: f.stamp_s,
                 })
             }

@@ -11,7 +11,7 @@ use anyhow::{Context, Result, bail};
 use calib_core::estimator::shifted_by_jump;
 use calib_core::geometry::{PoseError, pose_to_row_major};
 use calib_core::{Estimator, EstimatorConfig, LocalMapStatus, ScanView};
-use calib_datasets::{Drift, FrameSource, apply_drift, keep_rings};
+use calib_datasets::{Drift, FrameSource, apply_drift};
 use clap::Parser;
 
 use report::{FrameRecord, Report, Summary};
@@ -181,7 +181,7 @@ fn run(args: Args) -> Result<()> {
         }
         let mut frame = source.load(j)?;
         if args.keep_rings > 1 {
-            frame.scan = keep_rings(&frame.scan, args.keep_rings);
+            frame.keep_rings(args.keep_rings);
         }
         apply_drift(&mut frame.scan, &t_calib, &d);
         frame.stamp_s = source.looped_stamp_s(j, f, range.len());
@@ -192,6 +192,7 @@ fn run(args: Args) -> Result<()> {
                 &frame.image.view(),
                 &ScanView {
                     points: &frame.scan,
+                    times: frame.times.as_deref(),
                 },
                 frame.stamp_s,
                 f as u64,

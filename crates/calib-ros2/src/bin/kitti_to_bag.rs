@@ -9,7 +9,7 @@ use anyhow::{Context, Result, bail};
 use calib_core::geometry::pose_to_row_major;
 use calib_datasets::bag::BagWriter;
 use calib_datasets::ros_msgs::{CameraInfo, Header, Time, image_of_frame, xyzi_cloud};
-use calib_datasets::{Drift, FrameSource, apply_drift, keep_rings};
+use calib_datasets::{Drift, FrameSource, apply_drift};
 use clap::Parser;
 
 #[derive(Parser, Debug)]
@@ -78,7 +78,7 @@ fn run(args: Args) -> Result<()> {
     for (f, j) in range.clone().enumerate() {
         let mut frame = source.load(j)?;
         if args.keep_rings > 1 {
-            frame.scan = keep_rings(&frame.scan, args.keep_rings);
+            frame.keep_rings(args.keep_rings);
         }
         apply_drift(&mut frame.scan, &t_calib, &drift.at(f as u64));
         // KITTI's camera is triggered as the LiDAR faces forward, at the scan's stamp: one stamp

@@ -645,9 +645,7 @@ fn image_view(camera: &CameraSample) -> ImageView<'_> {
 }
 
 fn scan_view(scan: &ScanSample) -> ScanView<'_> {
-    ScanView {
-        points: scan.payload(),
-    }
+    ScanView::new(scan.payload())
 }
 
 fn scan_stamp_s(scan: &ScanSample) -> f64 {

@@ -280,7 +280,7 @@ fn run(args: Args) -> Result<()> {
             ) => {
                 let mut frame = frame.map_or_else(|| source.load(j), Ok)?;
                 if args.keep_rings > 1 {
-                    frame.scan = calib_datasets::keep_rings(&frame.scan, args.keep_rings);
+                    frame.keep_rings(args.keep_rings);
                 }
                 let fmt = match frame.image.format {
                     calib_core::PixelFormat::Gray8 => PIXEL_GRAY8,
