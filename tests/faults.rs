@@ -10,6 +10,7 @@ use calib_ipc::services::Opener;
 use calib_ipc::{Prefix, now_ns};
 use calib_msgs::{
     CameraFrameHeader, LidarScanHeader, PIXEL_GRAY8, PIXEL_RGB8, POINTS_XYZI_F32, SCHEMA_VERSION,
+    TIMES_NONE,
 };
 use calib_sidecar::state::read as read_state;
 use calib_system_tests::kitti_drive;
@@ -77,6 +78,7 @@ fn bad_frames_over_ipc_are_dropped_counted_and_named_and_the_daemon_keeps_going(
             sensor_id: 9,
             max_image_bytes: (k.width * k.height * 3) as usize,
             max_scan_points: 200_000,
+            scan_times: false,
         },
     )
     .expect("producer");
@@ -100,7 +102,7 @@ fn bad_frames_over_ipc_are_dropped_counted_and_named_and_the_daemon_keeps_going(
         point_count: count,
         point_stride: 16,
         point_layout: POINTS_XYZI_F32,
-        reserved: 0,
+        time_layout: TIMES_NONE,
     };
     let cam = |seq: u64, w: u32, h: u32, stride: u32| CameraFrameHeader {
         schema_version: SCHEMA_VERSION,

@@ -260,7 +260,13 @@ fn cyclone_dds_sensor_messages_reach_the_daemon_through_the_bridge_and_bad_ones_
     let drive = kitti_drive();
     let o = cyclone(
         "cyclone_publish_kitti.py",
-        &[drive.to_str().expect("utf-8"), "30", "10", "--malformed"],
+        &[
+            drive.to_str().expect("utf-8"),
+            "30",
+            "10",
+            "--malformed",
+            "--timed",
+        ],
         &dom,
     );
     assert!(
@@ -302,4 +308,9 @@ fn cyclone_dds_sensor_messages_reach_the_daemon_through_the_bridge_and_bad_ones_
         serde_json::from_slice(&std::fs::read(scene.path("latency.json")).expect("daemon report"))
             .expect("JSON");
     assert_eq!(d["counters"]["rejected"], 0, "{d}");
+    // The clouds' per-point times came through: every scan the daemon took carried them.
+    assert_eq!(
+        d["counters"]["scans_timed"], d["counters"]["scans_received"],
+        "{d}"
+    );
 }

@@ -49,30 +49,17 @@ fn kitti_replay_through_the_sidecar_gives_the_offline_estimates() {
     let drift_s = drift.display().to_string();
     let loops = "2";
 
+    let frames = [
+        "--kitti-raw",
+        &drive_s,
+        "--drift",
+        &drift_s,
+        "--loops",
+        loops,
+    ];
     // The offline evaluator on the same frames and drift.
-    let eval_out = scene.path("eval");
-    let status =
-        std::process::Command::new(calib_system_tests::built("calib-eval", "bin", "calib-eval"))
-            .args([
-                "--kitti-raw",
-                &drive_s,
-                "--drift",
-                &drift_s,
-                "--loops",
-                loops,
-                "--out",
-            ])
-            .arg(&eval_out)
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::null())
-            .status()
-            .expect("calib-eval runs");
-    assert!(status.success());
-    let report: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(eval_out.join("report.json")).expect("report"),
-    )
-    .expect("report JSON");
-    let offline = report["frames"].as_array().expect("frames");
+    let report = eval_frames(&frames, &scene.path("eval"));
+    let offline = report.as_array().expect("frames");
     let total = offline.len();
 
     let latency = scene.path("latency.json");
@@ -84,26 +71,7 @@ fn kitti_replay_through_the_sidecar_gives_the_offline_estimates() {
         &drive,
         &["--reset", "--config", full_rate.to_str().expect("utf-8")],
     );
-    let (mut listener, jsonl) =
-        scene.listener("extrinsics", &["--until-frame", &(total - 1).to_string()]);
-    // 4 Hz: slow enough that the 2-core machine drops no frame (one sidecar test at a time), so every
-    // estimate can be compared.
-    let mut replay = scene.spawn(
-        "kitti-replay",
-        "replay.log",
-        &[
-            "--kitti-raw",
-            &drive_s,
-            "--drift",
-            &drift_s,
-            "--loops",
-            loops,
-            "--rate",
-            "4",
-        ],
-    );
-    replay.succeeds(Duration::from_secs(120));
-    listener.succeeds(Duration::from_secs(60));
+    let jsonl = replay_at_4_hz(&scene, total, &frames);
     daemon.interrupt();
     assert!(
         daemon.log_text().contains("capture time went backwards"),
@@ -540,5 +508,156 @@ fn on_a_cpu_budget_frames_are_skipped_while_calibrated_and_a_mount_step_is_taken
         err(at(100)) < 0.1,
         "the step corrected on its frame: {}",
         at(100)
+    );
+}
+
+/// `extrinsics-listen` until frame `total − 1`, and `kitti-replay` with `args` at 4 Hz: slow enough
+/// that the 2-core machine drops no frame (one sidecar test at a time), so every estimate can be
+/// compared. Both run to their end; the listener's JSON lines.
+fn replay_at_4_hz(scene: &Scene, total: usize, args: &[&str]) -> std::path::PathBuf {
+    let (mut listener, jsonl) =
+        scene.listener("extrinsics", &["--until-frame", &(total - 1).to_string()]);
+    let mut args = args.to_vec();
+    args.extend(["--rate", "4"]);
+    let mut replay = scene.spawn("kitti-replay", "replay.log", &args);
+    replay.succeeds(Duration::from_secs(120));
+    listener.succeeds(Duration::from_secs(60));
+    jsonl
+}
+
+/// `calib-eval` with `args`, writing into `out`; the report's frames.
+fn eval_frames(args: &[&str], out: &std::path::Path) -> serde_json::Value {
+    let status =
+        std::process::Command::new(calib_system_tests::built("calib-eval", "bin", "calib-eval"))
+            .args(args)
+            .arg("--out")
+            .arg(out)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .status()
+            .expect("calib-eval runs");
+    assert!(status.success());
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).expect("report"))
+            .expect("report JSON");
+    report["frames"].clone()
+}
+
+/// Per-point times through the sidecar: KITTI frames 0–35 as shuffled PCDs with a `time` field,
+/// replayed into a daemon whose configuration has the sweep the wrong way round. The daemon's
+/// estimates are the offline ones with the same times, frame by frame; without the times the
+/// offline estimates part from those by far more than the comparison allows.
+#[test]
+fn per_point_times_reach_the_daemon_and_deskew_its_scans() {
+    let _serial = serial();
+    let scene = Scene::new("timed");
+    let folder = scene.path("frames");
+    let rig = calib_system_tests::write_frames_dir(
+        &kitti_drive(),
+        &folder,
+        0..36,
+        calib_system_tests::ScanFiles::TimedShuffledPcd,
+    );
+    let (rig_s, folder_s) = (
+        rig.to_str().expect("utf-8 path"),
+        folder.to_str().expect("utf-8 path"),
+    );
+    let drift = drift_file(&scene);
+    let drift_s = drift.to_str().expect("utf-8 path");
+    let wrong_sweep = |folder: &str, out: &str| {
+        eval_frames(
+            &[
+                "--rig",
+                rig_s,
+                "--frames-dir",
+                folder,
+                "--set",
+                "sweep_clockwise=0",
+                "--drift",
+                drift_s,
+            ],
+            &scene.path(out),
+        )
+    };
+    let offline = wrong_sweep(folder_s, "timed-eval");
+    let untimed_dir = scene.path("untimed");
+    calib_system_tests::write_frames_dir(
+        &kitti_drive(),
+        &untimed_dir,
+        0..36,
+        calib_system_tests::ScanFiles::ShuffledPcd,
+    );
+    let untimed = wrong_sweep(untimed_dir.to_str().expect("utf-8 path"), "untimed-eval");
+    let offline = offline.as_array().expect("frames");
+    let apart = offline
+        .iter()
+        .zip(untimed.as_array().expect("frames"))
+        .map(|(a, b)| difference(&matrix(a), &matrix(b)).0)
+        .fold(0.0, f64::max);
+    assert!(
+        apart > 0.1,
+        "times or not, offline estimates within {apart}°"
+    );
+
+    let config = scene.path("wrong-sweep.toml");
+    std::fs::write(
+        &config,
+        "[daemon]\ncpu_budget = 0\n[estimator]\nsweep_clockwise = 0\n",
+    )
+    .expect("config");
+    let mut daemon = scene.spawn(
+        "calibrator-daemon",
+        "daemon.log",
+        &[
+            "--rig",
+            rig_s,
+            "--reset",
+            "--config",
+            config.to_str().expect("utf-8 path"),
+            "--state",
+            scene.path("daemon.state").to_str().expect("utf-8 path"),
+            "--latency-report",
+            scene.path("latency.json").to_str().expect("utf-8 path"),
+        ],
+    );
+    let total = offline.len();
+    let jsonl = replay_at_4_hz(
+        &scene,
+        total,
+        &["--rig", rig_s, "--frames-dir", folder_s, "--drift", drift_s],
+    );
+    daemon.interrupt();
+    let report: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(scene.path("latency.json")).expect("the daemon's report"),
+    )
+    .expect("JSON");
+    let c = &report["counters"];
+    assert_eq!(c["scans_timed"], c["scans_received"], "{report}");
+    assert!(c["scans_received"].as_u64().is_some_and(|n| n > 0));
+    let mut compared = 0;
+    for l in &json_lines(&jsonl) {
+        let Some(frame) = l["frame"].as_u64() else {
+            continue;
+        };
+        // Up to the first drop, as the KITTI comparison above.
+        if l["state"] == "no_input" {
+            continue;
+        }
+        if l["dropped_frames"].as_u64().is_some_and(|d| d > 0) {
+            break;
+        }
+        let (rot, _) = difference(&matrix(l), &matrix(&offline[frame as usize]));
+        assert!(
+            rot < 0.01,
+            "frame {frame}: the daemon and calib-eval differ by {rot:.4}°"
+        );
+        compared += 1;
+    }
+    eprintln!(
+        "{compared} of {total} frames as calib-eval's; without times up to {apart:.3}° apart"
+    );
+    assert!(
+        compared >= total / 3,
+        "only {compared} of {total} frames compared"
     );
 }

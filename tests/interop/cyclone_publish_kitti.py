@@ -1,11 +1,11 @@
 """Publish a KITTI raw drive as a ROS 2 camera and LiDAR driver would, with Eclipse Cyclone DDS:
 sensor_msgs/msg/CameraInfo, Image (bgr8, as cv_bridge gives it) and PointCloud2 (x y z intensity
-float32) on /camera/camera_info, /camera/image_raw and /lidar/points, at RATE Hz. With --malformed,
+float32; with --timed also time, as a Velodyne driver writes it: seconds from the sweep's start) on /camera/camera_info, /camera/image_raw and /lidar/points, at RATE Hz. With --malformed,
 a bad message of each kind goes out after every tenth frame: an Image in an unknown encoding, a
 PointCloud2 whose intensity field does not fit its point_step, and bytes that are no CDR at all on
 the cloud topic (a writer of another type).
 
-usage: cyclone_publish_kitti.py DRIVE_DIR FRAMES RATE [--malformed] [--wait-subscribers S]
+usage: cyclone_publish_kitti.py DRIVE_DIR FRAMES RATE [--malformed] [--timed] [--wait-subscribers S]
 """
 
 import os
@@ -43,6 +43,7 @@ def main() -> None:
     drive = find_sync(Path(sys.argv[1]))
     frames, rate = int(sys.argv[2]), float(sys.argv[3])
     malformed = "--malformed" in sys.argv
+    timed = "--timed" in sys.argv
     wait_s = float(sys.argv[sys.argv.index("--wait-subscribers") + 1]) if "--wait-subscribers" in sys.argv else 10.0
     calib = {}
     for line in (drive.parent / "calib_cam_to_cam.txt").read_text().splitlines():
@@ -66,7 +67,8 @@ def main() -> None:
         sys.exit("the bridge's readers never matched")
     time.sleep(0.5)
 
-    fields = [PointField(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate(["x", "y", "z", "intensity"])]
+    names = ["x", "y", "z", "intensity"] + (["time"] if timed else [])
+    fields = [PointField(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate(names)]
     pngs = sorted((drive / "image_02" / "data").glob("*.png"))
     start = time.monotonic()
     for f in range(frames):
@@ -82,9 +84,14 @@ def main() -> None:
         w_img.write(Image(header=header, height=h, width=w, encoding="bgr8", is_bigendian=0, step=3 * w,
                           data=rgb[:, :, ::-1].tobytes()))
         pts = np.fromfile(drive / "velodyne_points" / "data" / f"{png.stem}.bin", np.float32).reshape(-1, 4)
+        if timed:
+            # The HDL-64E turns clockwise at 10 Hz and faces forward half-way through its sweep.
+            t = 0.05 - np.arctan2(pts[:, 1], pts[:, 0]) / (2 * np.pi * 10.0)
+            pts = np.column_stack([pts, t]).astype(np.float32)
+        step = 4 * len(names)
         cloud_header = Header(stamp=header.stamp, frame_id="lidar")
         w_pts.write(PointCloud2(header=cloud_header, height=1, width=len(pts), fields=fields, is_bigendian=False,
-                                point_step=16, row_step=16 * len(pts), data=pts.tobytes(), is_dense=True))
+                                point_step=step, row_step=step * len(pts), data=pts.tobytes(), is_dense=True))
         if malformed and f % 10 == 5:
             w_img.write(Image(header=header, height=2, width=2, encoding="yuv422", is_bigendian=0, step=4, data=bytes(8)))
             w_pts.write(PointCloud2(header=cloud_header, height=1, width=2, fields=fields, is_bigendian=False,

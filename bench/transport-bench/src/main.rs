@@ -179,6 +179,7 @@ fn ice_send(args: &Args, bytes: usize) -> Result<(serde_json::Value, Stats)> {
             sensor_id: 0,
             max_image_bytes: bytes,
             max_scan_points: 1,
+            scan_times: false,
         },
     )?;
     let mut child = spawn_receiver("ice", prefix.as_str(), bytes, args.count, args.warmup)?;

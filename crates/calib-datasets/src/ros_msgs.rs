@@ -507,6 +507,12 @@ impl CloudLayout {
         ]
     }
 
+    /// Point `i`'s time in seconds, when the cloud has a time field.
+    #[inline]
+    pub fn time_s(&self, data: &[u8], i: usize) -> Option<f64> {
+        self.time.map(|(f, s)| self.value(data, i, f) * s)
+    }
+
     /// The order the LiDAR stage reads the points in (see [`Cloud::into_scan_order`]): `None` when
     /// the cloud has no ring field and its own order is kept.
     pub fn scan_order(&self, data: &[u8]) -> Option<Vec<usize>> {

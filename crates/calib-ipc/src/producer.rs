@@ -8,7 +8,8 @@ use std::io::Cursor;
 
 use calib_msgs::{
     CameraFrameHeader, CameraInfo, LidarPoint, LidarScanHeader, PIXEL_GRAY8, PIXEL_RGB8,
-    POINTS_XYZI_F32, SCHEMA_VERSION, TrueExtrinsic, services,
+    POINTS_XYZI_F32, SCHEMA_VERSION, TIMES_F32_AFTER_POINTS, TIMES_NONE, TrueExtrinsic,
+    scan_payload_len, services,
 };
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -30,6 +31,8 @@ pub struct ProducerConfig {
     pub max_image_bytes: usize,
     /// Largest scan in points.
     pub max_scan_points: usize,
+    /// Scans may carry per-point times: a quarter more memory a scan.
+    pub scan_times: bool,
 }
 
 /// Why ports (of the shim, a subscriber or the extrinsics channel) could not be created.
@@ -162,7 +165,7 @@ impl SensorProducer {
         let lidar = Channel {
             publisher: lid
                 .publisher_builder()
-                .initial_max_slice_len(cfg.max_scan_points)
+                .initial_max_slice_len(scan_payload_len(cfg.max_scan_points, cfg.scan_times))
                 .allocation_strategy(AllocationStrategy::Static)
                 .max_loaned_samples(1)
                 .create()
@@ -309,20 +312,60 @@ impl SensorProducer {
         capture_stamp_ns: u64,
         point: impl FnMut(usize) -> LidarPoint,
     ) -> Result<LidarScanHeader, PublishError> {
+        self.publish_scan(count, capture_stamp_ns, point, None::<fn(usize) -> f32>)
+    }
+
+    /// Publish a scan of `count` points and their times (seconds, any origin), `point(i)` and
+    /// `time(i)` produced directly into shared memory ([`calib_msgs::TIMES_F32_AFTER_POINTS`]).
+    /// Needs [`ProducerConfig::scan_times`].
+    pub fn publish_timed_scan_with(
+        &mut self,
+        count: usize,
+        capture_stamp_ns: u64,
+        point: impl FnMut(usize) -> LidarPoint,
+        time: impl FnMut(usize) -> f32,
+    ) -> Result<LidarScanHeader, PublishError> {
+        self.publish_scan(count, capture_stamp_ns, point, Some(time))
+    }
+
+    fn publish_scan(
+        &mut self,
+        count: usize,
+        capture_stamp_ns: u64,
+        mut point: impl FnMut(usize) -> LidarPoint,
+        mut time: Option<impl FnMut(usize) -> f32>,
+    ) -> Result<LidarScanHeader, PublishError> {
         const S: &str = services::LIDAR_SCANS;
-        if count > self.cfg.max_scan_points {
+        let len = scan_payload_len(count, time.is_some());
+        let capacity = scan_payload_len(self.cfg.max_scan_points, self.cfg.scan_times);
+        if len > capacity {
             return Err(PublishError::TooLarge {
                 service: S,
-                needed: count,
-                capacity: self.cfg.max_scan_points,
+                needed: len,
+                capacity,
             });
         }
         let s = self
             .lidar
             .publisher
-            .loan_slice_uninit(count)
+            .loan_slice_uninit(len)
             .map_err(|e| PublishError::transport(S, &e))?;
-        let mut s = s.write_from_fn(point);
+        let mut s = s.write_from_fn(|j| {
+            if j < count {
+                return point(j);
+            }
+            // Four times an element after the points, the last padded.
+            let mut packed = [0.0; 4];
+            if let Some(time) = time.as_mut() {
+                for (k, t) in packed.iter_mut().enumerate() {
+                    let i = 4 * (j - count) + k;
+                    if i < count {
+                        *t = time(i);
+                    }
+                }
+            }
+            packed
+        });
         let header = LidarScanHeader {
             schema_version: SCHEMA_VERSION,
             sensor_id: self.cfg.sensor_id,
@@ -332,7 +375,11 @@ impl SensorProducer {
             point_count: count as u32,
             point_stride: size_of::<LidarPoint>() as u32,
             point_layout: POINTS_XYZI_F32,
-            reserved: 0,
+            time_layout: if len > count {
+                TIMES_F32_AFTER_POINTS
+            } else {
+                TIMES_NONE
+            },
         };
         *s.user_header_mut() = header;
         s.send().map_err(|e| PublishError::transport(S, &e))?;

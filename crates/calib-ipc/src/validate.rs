@@ -5,7 +5,7 @@ use std::fmt;
 
 use calib_msgs::{
     CameraFrameHeader, LidarPoint, LidarScanHeader, PIXEL_GRAY8, PIXEL_RGB8, POINTS_XYZI_F32,
-    SCHEMA_VERSION,
+    SCHEMA_VERSION, TIMES_F32_AFTER_POINTS, TIMES_NONE, scan_payload_len,
 };
 
 /// Why a received frame was dropped.
@@ -35,6 +35,10 @@ pub enum FrameRejected {
     EmptyScan,
     /// Point `index` has a NaN or infinite coordinate.
     NonFinitePoint { index: usize },
+    /// Unknown `time_layout` code.
+    TimeLayout { code: u32 },
+    /// Point `index`'s time is NaN or infinite.
+    NonFiniteTime { index: usize },
 }
 
 impl fmt::Display for FrameRejected {
@@ -71,6 +75,10 @@ impl fmt::Display for FrameRejected {
             FrameRejected::EmptyScan => write!(f, "scan has no points"),
             FrameRejected::NonFinitePoint { index } => {
                 write!(f, "point {index} has a non-finite coordinate")
+            }
+            FrameRejected::TimeLayout { code } => write!(f, "unknown time layout code {code}"),
+            FrameRejected::NonFiniteTime { index } => {
+                write!(f, "point {index} has a non-finite time")
             }
         }
     }
@@ -120,8 +128,23 @@ pub fn camera_frame(
     Ok(())
 }
 
-/// A LiDAR scan's header against its payload, and every point finite.
-pub fn lidar_scan(h: &LidarScanHeader, points: &[LidarPoint]) -> Result<(), FrameRejected> {
+/// A scan's points and, when it carries them, their times (see
+/// [`calib_msgs::TIMES_F32_AFTER_POINTS`]); of a payload [`lidar_scan`] accepted.
+pub fn scan_parts<'a>(
+    h: &LidarScanHeader,
+    payload: &'a [LidarPoint],
+) -> (&'a [LidarPoint], Option<&'a [f32]>) {
+    let n = (h.point_count as usize).min(payload.len());
+    let (points, rest) = payload.split_at(n);
+    let times = (h.time_layout == TIMES_F32_AFTER_POINTS)
+        .then_some(rest.as_flattened())
+        .filter(|t| t.len() >= n)
+        .map(|t| &t[..n]);
+    (points, times)
+}
+
+/// A LiDAR scan's header against its payload, every point finite, and every time if it has them.
+pub fn lidar_scan(h: &LidarScanHeader, payload: &[LidarPoint]) -> Result<(), FrameRejected> {
     if h.schema_version != SCHEMA_VERSION {
         return Err(FrameRejected::Schema {
             got: h.schema_version,
@@ -133,11 +156,20 @@ pub fn lidar_scan(h: &LidarScanHeader, points: &[LidarPoint]) -> Result<(), Fram
             stride: h.point_stride,
         });
     }
-    if h.point_count as usize != points.len() {
+    let timed = match h.time_layout {
+        TIMES_NONE => false,
+        TIMES_F32_AFTER_POINTS => true,
+        code => return Err(FrameRejected::TimeLayout { code }),
+    };
+    if scan_payload_len(h.point_count as usize, timed) != payload.len() {
         return Err(FrameRejected::PointCount {
             header: h.point_count,
-            payload: points.len(),
+            payload: payload.len(),
         });
+    }
+    let (points, times) = scan_parts(h, payload);
+    if let Some(index) = times.and_then(|t| t.iter().position(|t| !t.is_finite())) {
+        return Err(FrameRejected::NonFiniteTime { index });
     }
     if points.is_empty() {
         return Err(FrameRejected::EmptyScan);
@@ -228,6 +260,30 @@ mod tests {
             lidar_scan(&s, &pts),
             Err(FrameRejected::PointLayout { .. })
         ));
+
+        // Three points and their times, packed into one more element.
+        let mut timed = h(3);
+        timed.time_layout = TIMES_F32_AFTER_POINTS;
+        let mut payload = pts.to_vec();
+        payload.push([0.0, 0.05, 0.1, 0.0]);
+        assert_eq!(lidar_scan(&timed, &payload), Ok(()));
+        let (p, t) = scan_parts(&timed, &payload);
+        assert_eq!((p, t), (&pts[..], Some(&[0.0, 0.05, 0.1][..])));
+        assert_eq!(scan_parts(&h(3), &pts), (&pts[..], None));
+        assert!(matches!(
+            lidar_scan(&timed, &pts),
+            Err(FrameRejected::PointCount { .. })
+        ));
+        payload[3][1] = f32::INFINITY;
+        assert_eq!(
+            lidar_scan(&timed, &payload),
+            Err(FrameRejected::NonFiniteTime { index: 1 })
+        );
+        timed.time_layout = 7;
+        assert_eq!(
+            lidar_scan(&timed, &payload),
+            Err(FrameRejected::TimeLayout { code: 7 })
+        );
     }
 
     use proptest::prelude::*;
@@ -250,7 +306,7 @@ mod tests {
 
         #[test]
         fn scan_headers_match_their_payload(
-            count in any::<u32>(), stride in any::<u32>(), layout in 0u32..3,
+            count in any::<u32>(), stride in any::<u32>(), layout in 0u32..3, times in 0u32..3,
             pts in proptest::collection::vec(proptest::array::uniform4(any::<f32>()), 0..50),
         ) {
             let h = LidarScanHeader {
@@ -258,10 +314,14 @@ mod tests {
                 point_count: count,
                 point_stride: stride,
                 point_layout: layout,
+                time_layout: times,
                 ..Default::default()
             };
             if lidar_scan(&h, &pts).is_ok() {
-                prop_assert_eq!(count as usize, pts.len());
+                prop_assert_eq!(scan_payload_len(count as usize, times == 1), pts.len());
+                let (p, t) = scan_parts(&h, &pts);
+                prop_assert_eq!(p.len(), count as usize);
+                prop_assert_eq!(t.map_or(count as usize, <[f32]>::len), count as usize);
                 prop_assert!(pts.iter().all(|p| p[..3].iter().all(|v| v.is_finite())));
             }
         }

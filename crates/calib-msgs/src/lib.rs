@@ -13,7 +13,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Bumped on every change of a type below or of a service's meaning.
-pub const SCHEMA_VERSION: u32 = 3;
+pub const SCHEMA_VERSION: u32 = 4;
 
 /// The service attribute key that carries [`SCHEMA_VERSION`].
 pub const SCHEMA_ATTRIBUTE: &str = "calib.schema_version";
@@ -92,7 +92,24 @@ pub struct CameraFrameHeader {
 /// One LiDAR point in the [`POINTS_XYZI_F32`] layout.
 pub type LidarPoint = [f32; 4];
 
-/// User header of a LiDAR scan; the payload is `point_count` points of `point_stride` bytes.
+/// `LidarScanHeader::time_layout`: the scan carries no per-point times.
+pub const TIMES_NONE: u32 = 0;
+/// `LidarScanHeader::time_layout`: after the points, `point_count` `f32` times (when each point was
+/// measured, seconds after the scan's earliest point), four to a [`LidarPoint`] element, the last
+/// one padded with zeros ([`scan_payload_len`]).
+pub const TIMES_F32_AFTER_POINTS: u32 = 1;
+
+/// Payload elements of a scan of `point_count` points, with or without its times.
+pub const fn scan_payload_len(point_count: usize, timed: bool) -> usize {
+    if timed {
+        point_count + point_count.div_ceil(4)
+    } else {
+        point_count
+    }
+}
+
+/// User header of a LiDAR scan; the payload is `point_count` points of `point_stride` bytes, then
+/// their times when `time_layout` says so.
 #[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
 #[type_name("calib::LidarScanHeader")]
 #[repr(C)]
@@ -107,7 +124,8 @@ pub struct LidarScanHeader {
     pub point_count: u32,
     pub point_stride: u32,
     pub point_layout: u32,
-    pub reserved: u32,
+    /// [`TIMES_NONE`] or [`TIMES_F32_AFTER_POINTS`].
+    pub time_layout: u32,
 }
 
 /// Camera intrinsics of the images on [`services::CAMERA_FRAMES`].

@@ -25,6 +25,8 @@ pub struct StageTimes {
 pub struct Counters {
     pub camera_frames_received: u64,
     pub scans_received: u64,
+    /// Of those, scans with per-point times (they de-skew the sweep, not the sweep model).
+    pub scans_timed: u64,
     /// Pairs processed by the estimator.
     pub frames_processed: u64,
     /// Pairs dropped because the worker was busy and a newer pair arrived (drop-oldest).

@@ -401,6 +401,8 @@ fn run(args: Args) -> Result<()> {
         sensor_id: 3,
         max_image_bytes: args.max_image_bytes,
         max_scan_points: args.max_scan_points,
+        // Drivers' clouds often carry per-point times (Ouster `t`, Velodyne `time`): they de-skew.
+        scan_times: true,
     };
     let worker = {
         let (prefix, stop, shared) = (prefix.clone(), stop.clone(), shared.clone());

@@ -492,6 +492,9 @@ fn main_loop(
                         bump(counters, |c| c.rejected += 1);
                         continue;
                     }
+                    if h.time_layout != calib_msgs::TIMES_NONE {
+                        bump(counters, |c| c.scans_timed += 1);
+                    }
                     if let Some(Scan(old)) = inbox.put_scan(Scan(s)) {
                         tracing::warn!(
                             dropped_seq = old.user_header().sequence,
@@ -645,7 +648,8 @@ fn image_view(camera: &CameraSample) -> ImageView<'_> {
 }
 
 fn scan_view(scan: &ScanSample) -> ScanView<'_> {
-    ScanView::new(scan.payload())
+    let (points, times) = calib_ipc::validate::scan_parts(scan.user_header(), scan.payload());
+    ScanView { points, times }
 }
 
 fn scan_stamp_s(scan: &ScanSample) -> f64 {

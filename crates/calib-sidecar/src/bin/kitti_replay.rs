@@ -142,6 +142,8 @@ fn run(args: Args) -> Result<()> {
             sensor_id: 2,
             max_image_bytes: k.width as usize * k.height as usize * 3,
             max_scan_points: args.max_scan_points,
+            // A folder's PCDs and a bag's clouds may carry per-point times; KITTI's scans do not.
+            scan_times: matches!(source, FrameSource::Folder(_) | FrameSource::Bag { .. }),
         },
     )?;
     let truth = GroundTruthPublisher::new(&opener)?;
@@ -299,7 +301,13 @@ fn run(args: Args) -> Result<()> {
                 )?;
                 let pts = &frame.scan;
                 sleep_until(image_due + lag);
-                producer.publish_scan_with(pts.len(), stamp_ns, |i| m.apply(pts[i]))?;
+                let point = |i: usize| m.apply(pts[i]);
+                match &frame.times {
+                    Some(t) => {
+                        producer.publish_timed_scan_with(pts.len(), stamp_ns, point, |i| t[i])
+                    }
+                    None => producer.publish_scan_with(pts.len(), stamp_ns, point),
+                }?;
             }
         }
         published += 1;
