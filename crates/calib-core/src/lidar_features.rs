@@ -484,8 +484,8 @@ impl LidarFeatures {
 
     /// Extract line points of `scan` that project into the camera under `t_cam_lidar`, into `out`.
     /// With per-point times, each line point keeps its time after the median time of the points in
-    /// the image's centre tenth of columns: when a spinning LiDAR faced the camera (within 0.5 ms
-    /// at 10 Hz and an 80° view), the middle of a solid-state LiDAR's pattern.
+    /// the image's centre tenth of columns: when a spinning LiDAR faced the camera (a band of ±4°,
+    /// ±1.1 ms of a 10 Hz sweep, in an 80° view), the middle of a solid-state LiDAR's pattern.
     pub fn extract(
         &mut self,
         scan: &ScanView<'_>,

@@ -507,6 +507,11 @@ impl CloudLayout {
         ]
     }
 
+    /// The cloud has a per-point time field.
+    pub fn has_time(&self) -> bool {
+        self.time.is_some()
+    }
+
     /// Point `i`'s time in seconds, when the cloud has a time field.
     #[inline]
     pub fn time_s(&self, data: &[u8], i: usize) -> Option<f64> {

@@ -4,7 +4,8 @@
 //! Every type is `#[repr(C)]`, `ZeroCopySend` and carries an explicit, stable type name, so two
 //! processes agree on the layout no matter how each was compiled. Every service is created with the
 //! [`SCHEMA_ATTRIBUTE`] attribute set to [`SCHEMA_VERSION`]: a process built against another schema
-//! version refuses to connect instead of misreading memory. Nothing here has logic.
+//! version refuses to connect instead of misreading memory. Nothing here has logic but
+//! [`scan_payload_len`], the size of a scan's layout.
 //!
 //! Conventions: stamps are nanoseconds of the host's `CLOCK_MONOTONIC` (one clock for every process
 //! on the vehicle computer); matrices are row-major; `T_cam_lidar` maps a LiDAR point into the

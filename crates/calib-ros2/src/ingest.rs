@@ -167,24 +167,34 @@ impl Ingest {
         let all_finite = m.is_dense || (0..layout.count).all(finite);
         // Times go out as seconds after the cloud's earliest point: an absolute stamp would lose
         // its microseconds in f32.
-        let has_time = layout.count > 0 && layout.time_s(data, 0).is_some();
-        let t0 = has_time.then(|| {
+        let t0 = layout.has_time().then(|| {
             (0..layout.count)
                 .filter_map(|i| layout.time_s(data, i))
                 .fold(f64::INFINITY, f64::min)
         });
+        // Generic in the index map: a call through a pointer per point cost the bridge 1–2 ms a
+        // KITTI cloud.
+        fn publish(
+            producer: &mut SensorProducer,
+            layout: &CloudLayout,
+            data: &[u8],
+            (stamp, t0): (u64, Option<f64>),
+            count: usize,
+            at: impl Fn(usize) -> usize,
+        ) -> Result<LidarScanHeader, PublishError> {
+            match t0 {
+                Some(t0) => producer.publish_timed_scan_with(
+                    count,
+                    stamp,
+                    |i| layout.point(data, at(i)),
+                    |i| (layout.time_s(data, at(i)).unwrap_or(t0) - t0) as f32,
+                ),
+                None => producer.publish_scan_with(count, stamp, |i| layout.point(data, at(i))),
+            }
+        }
         let producer = &mut self.producer;
-        let mut publish = |count: usize, at: &dyn Fn(usize) -> usize| match t0 {
-            Some(t0) => producer.publish_timed_scan_with(
-                count,
-                stamp,
-                |i| layout.point(data, at(i)),
-                |i| (layout.time_s(data, at(i)).unwrap_or(t0) - t0) as f32,
-            ),
-            None => producer.publish_scan_with(count, stamp, |i| layout.point(data, at(i))),
-        };
         let h = if order.is_none() && all_finite {
-            publish(layout.count, &|i| i)?
+            publish(producer, &layout, data, (stamp, t0), layout.count, |i| i)?
         } else {
             self.kept.clear();
             let keep = |&i: &usize| finite(i);
@@ -197,7 +207,9 @@ impl Ingest {
                     .extend((0..layout.count).filter(keep).map(|i| i as u32)),
             }
             let kept = &self.kept;
-            publish(kept.len(), &|i| kept[i] as usize)?
+            publish(producer, &layout, data, (stamp, t0), kept.len(), |i| {
+                kept[i] as usize
+            })?
         };
         self.counters.clouds_published += 1;
         Ok(h)
