@@ -293,6 +293,45 @@ pub fn write_frames_dir(
     path
 }
 
+/// Frames `range` of a KITTI drive as a folder of frames (`.bin` scans) whose images a lens
+/// `model` (`"opencv"` or `"fisheye"`, coefficients `d`) has distorted, with the `rig.json` that
+/// says so: the same camera `K`, the same calibration. Returns the rig path.
+pub fn write_warped_frames_dir(
+    drive: &Path,
+    out: &Path,
+    range: std::ops::Range<usize>,
+    model: &str,
+    d: &[f64],
+) -> PathBuf {
+    let rig = write_frames_dir(drive, out, range, ScanFiles::Bin);
+    let lens = match model {
+        "fisheye" => calib_core::CameraModel::Fisheye(d.try_into().expect("4 coefficients")),
+        _ => calib_core::CameraModel::opencv(d).expect("4, 5 or 8 coefficients"),
+    };
+    let k = calib_datasets::RawDrive::open(drive)
+        .expect("KITTI drive")
+        .calibration
+        .intrinsics;
+    for entry in std::fs::read_dir(out).expect("folder") {
+        let path = entry.expect("entry").path();
+        if path.extension().is_some_and(|e| e == "png") {
+            let rect = calib_datasets::kitti::read_png(&path).expect("png");
+            let raw = calib_datasets::warp::distort_image(&rect, &k, &lens);
+            let color = match raw.format {
+                calib_core::PixelFormat::Gray8 => image::ExtendedColorType::L8,
+                calib_core::PixelFormat::Rgb8 => image::ExtendedColorType::Rgb8,
+            };
+            image::save_buffer(&path, &raw.data, raw.width, raw.height, color).expect("png");
+        }
+    }
+    let mut r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&rig).expect("rig.json")).expect("JSON");
+    r["camera"]["model"] = model.into();
+    r["camera"]["D"] = d.to_vec().into();
+    std::fs::write(&rig, r.to_string()).expect("rig.json");
+    rig
+}
+
 /// The shared OpenCalib sample (one frame of a distorted 1920×1200 camera and an unorganised ascii
 /// PCD). Panics when it is missing.
 pub fn opencalib_sample() -> PathBuf {

@@ -5,7 +5,9 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use calib_system_tests::{ScanFiles, built, kitti_drive, opencalib_sample, write_frames_dir};
+use calib_system_tests::{
+    ScanFiles, built, kitti_drive, opencalib_sample, write_frames_dir, write_warped_frames_dir,
+};
 
 fn scratch(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("calib-rig-test-{}-{name}", std::process::id()));
@@ -249,4 +251,106 @@ fn per_point_times_in_a_pcd_deskew_without_a_sweep_model() {
         c > a + 0.05,
         "the wrong model without times: {c} against {a}"
     );
+}
+
+/// KITTI frames 0–35 with their images distorted by a strong OpenCV lens (KITTI's own raw camera
+/// 02's coefficients, k1 −0.37) and by a fisheye one, each rig file saying so: under the paper's
+/// drift (seeds 1–3, 3 loops: one seed's single run differs by whichever frame an update comes on)
+/// the mean error is the rectified folder's, and with nothing drifting nothing moves.
+#[test]
+fn warped_kitti_frames_with_a_rig_that_says_so() {
+    let drive = kitti_drive();
+    let dir = scratch("warped");
+    let lenses: [(&str, &[f64], f64); 2] = [
+        (
+            "opencv",
+            &[-0.3691, 0.1969, 0.00135, 0.00057, -0.0677],
+            0.02,
+        ),
+        ("fisheye", &[-0.013, 0.012, -0.010, 0.003], 0.03),
+    ];
+    let mut folders = vec![(
+        "rectified",
+        write_frames_dir(&drive, &dir.join("rectified"), 0..36, ScanFiles::Bin),
+    )];
+    for (model, d, _) in lenses {
+        let rig = write_warped_frames_dir(&drive, &dir.join(model), 0..36, model, d);
+        folders.push((model, rig));
+    }
+    // Every run as (folder, drift seed or none), two at a time on the two cores.
+    let mut jobs = Vec::new();
+    for (name, rig) in &folders {
+        for seed in ["1", "2", "3"] {
+            jobs.push((*name, rig.clone(), Some(seed)));
+        }
+        if *name != "rectified" {
+            jobs.push((*name, rig.clone(), None));
+        }
+    }
+    let next = std::sync::Mutex::new(jobs.into_iter());
+    let results = std::sync::Mutex::new(Vec::new());
+    std::thread::scope(|s| {
+        for _ in 0..2 {
+            s.spawn(|| {
+                loop {
+                    let job = next.lock().expect("jobs").next();
+                    let Some((name, rig, seed)) = job else { break };
+                    let folder = rig.parent().expect("folder").to_str().expect("utf-8");
+                    let out = dir.join(format!("{name}-{}", seed.unwrap_or("still")));
+                    let mut args = vec![
+                        "--rig",
+                        rig.to_str().expect("utf-8"),
+                        "--frames-dir",
+                        folder,
+                        "--loops",
+                        "3",
+                        "--overlays",
+                        "0",
+                        "--out",
+                        out.to_str().expect("utf-8"),
+                    ];
+                    match seed {
+                        Some(seed) => args.extend(["--paper-drift", seed]),
+                        None => args.extend(["--skip", "0"]),
+                    }
+                    let r = eval(&args);
+                    let summary = &r["summary"];
+                    let value = match seed {
+                        Some(_) => summary["rot_mean_deg"].as_f64(),
+                        None => summary["rot_max_deg"].as_f64(),
+                    };
+                    let value = value.expect("summary");
+                    results.lock().expect("results").push((name, seed, value));
+                }
+            });
+        }
+    });
+    let results = results.into_inner().expect("results");
+    let drift_mean = |name: &str| {
+        let m: Vec<f64> = results
+            .iter()
+            .filter(|(n, s, _)| *n == name && s.is_some())
+            .map(|r| r.2)
+            .collect();
+        assert_eq!(m.len(), 3);
+        m.iter().sum::<f64>() / 3.0
+    };
+    let rect = drift_mean("rectified");
+    for (model, _, within) in lenses {
+        let mean = drift_mean(model);
+        let moved = results
+            .iter()
+            .find(|(n, s, _)| *n == model && s.is_none())
+            .expect("the no-drift run")
+            .2;
+        eprintln!(
+            "{model}: paper drift {mean:.3}° (rectified {rect:.3}°); nothing drifting moved {moved:.3}°"
+        );
+        // Measured: 0.145° (opencv) and 0.144° (fisheye) against 0.145°; 0.000° at rest.
+        assert!(
+            (mean - rect).abs() < within,
+            "{model}: {mean} against {rect}"
+        );
+        assert!(moved <= 0.25, "{model}: a calibrated rig moved {moved}°");
+    }
 }

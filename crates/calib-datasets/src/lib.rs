@@ -14,6 +14,7 @@ pub mod rings;
 pub mod ros_msgs;
 pub mod source;
 pub mod synthetic;
+pub mod warp;
 
 pub use drift::{Drift, DriftTransform, apply_drift};
 pub use error::ReadError;
