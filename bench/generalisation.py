@@ -44,6 +44,13 @@ def run(evaluator, out_root, stretch, rings, drift, seed, loops, extra):
     return (stretch, rings, drift, seed), rep
 
 
+def axis_means(rep):
+    """Mean |error| per rotation axis (camera x, y, z) over the frames the summary counts."""
+    skip = rep["summary"]["skip"]
+    recs = [r for r in rep["frames"] if r["frame"] >= skip]
+    return [sum(abs(r["rot_err_deg"][i]) for r in recs) / max(len(recs), 1) for i in range(3)]
+
+
 def flagged_within(rep, frames=2):
     """Share of the drift steps after the first whose verdict is `miscalibrated` within `frames`."""
     recs = rep["frames"]
@@ -91,7 +98,8 @@ def main():
             print(f"  {st:>6} {64 // k:2d} rings: {s['rot_max_deg']:.3f} / {s['trans_max_cm']:.2f} / "
                   f"{s['updates_published']} / {100 * mis:.1f} %")
     print("drift: mean / max per-axis error (deg) over frames >= 10, translation mean (cm), "
-          "steps flagged within 2 frames")
+          "steps flagged within 2 frames; the mean by axis (camera x / y / z)")
+    row_means = []
     for st in stretches:
         for k in rings:
             for d in ("paper", "axis"):
@@ -102,8 +110,11 @@ def main():
                 fl = [flagged_within(r) for r in reps]
                 fl = [f for f in fl if f is not None]
                 flag = f"{100 * sum(fl) / len(fl):.0f} %" if fl else "-"
+                ax = [sum(axis_means(r)[i] for r in reps) / len(reps) for i in range(3)]
+                row_means.append(mean)
                 print(f"  {st:>6} {64 // k:2d} rings {d:>5}: {mean:.3f} / {mx:.3f} / {tr:.2f} / {flag}"
-                      f"   (seeds {a.seeds})")
+                      f"; {ax[0]:.3f} / {ax[1]:.3f} / {ax[2]:.3f}   (seeds {a.seeds})")
+    print(f"mean of the {len(row_means)} drift rows: {sum(row_means) / len(row_means):.3f}")
 
 
 if __name__ == "__main__":
