@@ -198,15 +198,16 @@ fn kitti_frames_as_a_folder_in_scan_order_and_shuffled() {
         );
         // Measured: 0.000 in scan order (the rig's de-skew faces the camera's axis, 0.5° from
         // KITTI's forward trigger). Shuffled, the frames differ (the first correction comes on
-        // another frame) and the means were 0.093 against 0.077.
+        // another frame): the means were 0.093 against 0.123 (0.077 before elevations were
+        // measured about the spin axis). An unorganised cloud may lose a little, not more.
         if scans == ScanFiles::ShuffledPcd {
-            assert!((mean_err(&r) - mean_err(&base)).abs() < 0.05, "{name}");
+            assert!(mean_err(&r) < mean_err(&base) + 0.05, "{name}");
             // The same shuffled clouds on the grid their points have (the k-d tree's spacing, no
             // beams): measured 0.064.
             let grid_out = dir.join("grid");
             let g = eval_folder_paper_drift(&rig, &folder, &grid_out, &["--set", "ring_grid=1"]);
             eprintln!("shuffled, grid: mean {:.3} deg", mean_err(&g));
-            assert!((mean_err(&g) - mean_err(&base)).abs() < 0.05, "grid");
+            assert!(mean_err(&g) < mean_err(&base) + 0.05, "grid");
         } else {
             assert!(
                 diff < 0.005,

@@ -363,6 +363,11 @@ pub struct LidarFeatures {
     members: Vec<u32>,
     /// Mean elevation step between adjacent rows (radians).
     ring_spacing: f32,
+    /// The direction elevations are measured from: the spin axis of a scan in ring order
+    /// ([`Self::spin_axis`]), else the frame's z.
+    axis: [f32; 3],
+    /// Per ring: the sum of its points' unit directions, for the spin axis.
+    ring_dir_sum: Vec<[f64; 3]>,
     /// The rings of clouds in no scan order.
     beams: Beams,
     /// The angular grid of clouds with neither scan order nor beams, once measured.
@@ -400,6 +405,8 @@ impl LidarFeatures {
             stack: Vec::with_capacity(cells),
             members: Vec::with_capacity(cells),
             ring_spacing: 0.007,
+            axis: [0.0, 0.0, 1.0],
+            ring_dir_sum: vec![[0.0; 3]; MAX_RINGS],
             beams: Beams::new(),
             grid: None,
             centre_times: Vec::with_capacity(max_points),
@@ -585,6 +592,7 @@ impl LidarFeatures {
             // Wraps of the azimuth make rings only in a ring-major scan: a shuffled or merged cloud
             // wraps too, into "rings" that span the whole field of view.
             if rings >= 2 {
+                self.axis = self.spin_axis(pts, rings);
                 self.ring_means(pts, rings);
                 if !self.rings_are_ring_major(pts, rings) {
                     rings = 0;
@@ -592,6 +600,9 @@ impl LidarFeatures {
             }
         }
         let mut stats_current = rings >= 2;
+        if rings < 2 {
+            self.axis = [0.0, 0.0, 1.0];
+        }
         if rings < 2 && self.cfg.ring_mode == RingMode::ScanOrder {
             let near = self.cfg.min_range_m * 1.5;
             rings = self
@@ -660,13 +671,70 @@ impl LidarFeatures {
         (rings, cols)
     }
 
-    /// Each point's elevation (into `elev`) and each ring's mean (into `ring_elev_sum` /
-    /// `ring_count`).
+    /// The spin axis of a scan in ring order, turned to the frame's z side: each ring's directions
+    /// lie on a cone about it, so about their ring's mean they span the plane across it, and the
+    /// axis is the direction their scatter leaves out. A mount that tilts the sensor tilts its rings
+    /// in the frame: measured about z, a ring seen over part of its turn (the scan's first and last
+    /// ring, one beam split at the wrap) takes the tilt's sine into its mean elevation, and on KITTI
+    /// with the cloud turned 1.5° about the camera's axis that moved it three rows, into other beams'
+    /// rows. Without a clear axis (fewer than two rings with points, or a scatter that leaves out
+    /// no one direction), z.
+    fn spin_axis(&mut self, pts: &[[f32; 4]], rings: usize) -> [f32; 3] {
+        let z = [0.0, 0.0, 1.0];
+        let unit = |p: &[f32; 4]| {
+            let n = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+            (n > 0.0 && n.is_finite())
+                .then(|| [(p[0] / n) as f64, (p[1] / n) as f64, (p[2] / n) as f64])
+        };
+        // Every 8th point: 15,000 directions of a KITTI scan fix the axis to far below a
+        // ring step, at an eighth of the cost of all of them.
+        const EVERY: usize = 8;
+        self.ring_dir_sum[..rings].fill([0.0; 3]);
+        self.ring_count[..rings].fill(0);
+        for (i, p) in pts.iter().enumerate().step_by(EVERY) {
+            if let Some(u) = unit(p) {
+                let r = self.ring_of[i] as usize;
+                let s = &mut self.ring_dir_sum[r];
+                (s[0], s[1], s[2]) = (s[0] + u[0], s[1] + u[1], s[2] + u[2]);
+                self.ring_count[r] += 1;
+            }
+        }
+        let mut scatter = nalgebra::Matrix3::<f64>::zeros();
+        for (i, p) in pts.iter().enumerate().step_by(EVERY) {
+            let r = self.ring_of[i] as usize;
+            if let Some(u) = unit(p) {
+                let c = self.ring_count[r] as f64;
+                let m = self.ring_dir_sum[r];
+                let d = nalgebra::Vector3::new(u[0] - m[0] / c, u[1] - m[1] / c, u[2] - m[2] / c);
+                scatter += d * d.transpose();
+            }
+        }
+        let eig = nalgebra::SymmetricEigen::new(scatter);
+        let mut idx = [0usize, 1, 2];
+        idx.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
+        let (least, next) = (eig.eigenvalues[idx[0]], eig.eigenvalues[idx[1]]);
+        if !(least.is_finite() && next > 10.0 * least.max(0.0)) {
+            return z;
+        }
+        let a = eig.eigenvectors.column(idx[0]);
+        let sign = if a[2] < 0.0 { -1.0 } else { 1.0 };
+        [
+            (sign * a[0]) as f32,
+            (sign * a[1]) as f32,
+            (sign * a[2]) as f32,
+        ]
+    }
+
+    /// Each point's elevation about [`Self::axis`] (into `elev`) and each ring's mean (into
+    /// `ring_elev_sum` / `ring_count`).
     fn ring_means(&mut self, pts: &[[f32; 4]], rings: usize) {
         self.ring_elev_sum[..rings].fill(0.0);
         self.ring_count[..rings].fill(0);
+        let a = self.axis;
         for (i, p) in pts.iter().enumerate() {
-            let e = p[2].atan2((p[0] * p[0] + p[1] * p[1]).sqrt());
+            let along = a[0] * p[0] + a[1] * p[1] + a[2] * p[2];
+            let n2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2];
+            let e = along.atan2((n2 - along * along).max(0.0).sqrt());
             self.elev[i] = e;
             if e.is_finite() {
                 let r = self.ring_of[i] as usize;
@@ -1117,6 +1185,67 @@ mod tests {
                 v.x[1]
             );
             assert!((v.y[0] - s).abs() < 1e-6 && (v.y[1] + s).abs() < 1e-6);
+        }
+    }
+
+    /// A 64-beam scan in ring order whose first ring is the last quarter turn of the top beam (as
+    /// KITTI's scans begin), its frame rolled by the mount: the rows keep the beams' order, because
+    /// elevations are measured about the spin axis. About z, the partial ring's mean takes the roll's
+    /// sine (1.3° at 2°) and lands below three other beams.
+    #[test]
+    fn rows_keep_the_beams_order_when_the_mount_rolls() {
+        let beam_elev = |b: usize| (2.0 - 0.425 * b as f32).to_radians();
+        let ring = |b: usize, from: f32, to: f32, out: &mut Vec<[f32; 4]>| {
+            let n = ((from - to) / 0.2f32.to_radians()).round() as usize;
+            for j in 0..n {
+                let az = from - (j as f32 + 0.5) * (from - to) / n as f32;
+                let (e, r) = (beam_elev(b), 12.0 + (j % 7) as f32);
+                out.push([
+                    r * e.cos() * az.cos(),
+                    r * e.cos() * az.sin(),
+                    r * e.sin(),
+                    0.0,
+                ]);
+            }
+        };
+        // Each turn leaves a few degrees out behind, so that the roll moves no return across the
+        // seam where the azimuth wraps.
+        let (pi, gap) = (std::f32::consts::PI, 0.05);
+        let mut level = Vec::new();
+        ring(0, -0.5 * pi, gap - pi, &mut level);
+        for b in 0..64 {
+            ring(b, pi - gap, gap - pi, &mut level);
+        }
+        for roll_deg in [2.0f32, -2.0] {
+            let (c, s) = (roll_deg.to_radians().cos(), roll_deg.to_radians().sin());
+            let pts: Vec<[f32; 4]> = level
+                .iter()
+                .map(|p| [p[0], c * p[1] - s * p[2], s * p[1] + c * p[2], 0.0])
+                .collect();
+            let mut f = LidarFeatures::new(LidarConfig::default(), pts.len());
+            let (rings, _) = f.assign_rings(&pts);
+            assert_eq!(rings, 65, "roll {roll_deg}°");
+            let tilt = f.axis[2].clamp(-1.0, 1.0).acos().to_degrees();
+            assert!(
+                (tilt - roll_deg.abs()).abs() < 0.01,
+                "roll {roll_deg}°: axis {:?}",
+                f.axis
+            );
+            // Ring 0 and ring 1 are the top beam, then one beam a ring.
+            assert!(
+                f.ring_rank[0] <= 1,
+                "roll {roll_deg}°: ranks {:?}",
+                &f.ring_rank[..8]
+            );
+            for r in 1..64 {
+                assert!(
+                    f.ring_rank[r] < f.ring_rank[r + 1],
+                    "roll {roll_deg}°: ring {r} ranked {}, ring {} {}",
+                    f.ring_rank[r],
+                    r + 1,
+                    f.ring_rank[r + 1]
+                );
+            }
         }
     }
 
