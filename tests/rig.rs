@@ -162,7 +162,7 @@ fn mean_err(r: &serde_json::Value) -> f64 {
 
 /// KITTI frames 0–35 as a folder of frames with a rig.json, under the paper's drift: with the scans
 /// as `.bin` or as PCD in scan order the estimates are the KITTI reader's; shuffled (an unorganised
-/// cloud whose beams are found from elevation, or read on its measured angular grid) they stay close.
+/// cloud whose beams are found from elevation, or read on its measured angular grid) they lose little.
 #[test]
 fn kitti_frames_as_a_folder_in_scan_order_and_shuffled() {
     let drive = kitti_drive();
