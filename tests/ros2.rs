@@ -90,7 +90,7 @@ fn a_bag_written_by_rosbags_gives_the_kitti_folder_estimates_frame_by_frame() {
     assert_eq!(a["frames"].as_array().map(Vec::len), Some(36));
     // The stamps go through nanoseconds in the bag: the estimates differ in the last bits only.
     assert_same_estimates(&a, &b, 1e-9);
-    // Under the paper's drift the bag run corrects as the folder run does (0.077° today).
+    // Under the paper's drift the bag run corrects as the folder run does (0.123° today).
     let mean = a["summary"]["rot_mean_deg"].as_f64().expect("rot_mean_deg");
     assert!(mean < 0.15, "mean per-axis error {mean}°");
 }
