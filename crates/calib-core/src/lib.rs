@@ -8,6 +8,7 @@
 //! frame: `pixel ~ K · T_cam_lidar · X`.
 pub mod beams;
 pub mod camera;
+pub mod cells;
 pub mod config;
 pub mod decide;
 pub mod estimator;

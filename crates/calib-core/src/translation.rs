@@ -6,10 +6,9 @@
 //! the best cell over them is proposed once the frames prefer it to the published translation by a
 //! paired margin.
 
-use rayon::prelude::*;
-
 use nalgebra::{Matrix2x3, Matrix3, UnitQuaternion, Vector3};
 
+use crate::cells::CellHistory;
 use crate::geometry::{Intrinsics, Pose, Projection};
 use crate::score::{Stage, WindowFrame};
 
@@ -21,13 +20,8 @@ pub struct TranslationProfile {
     /// Each cell's six lattice neighbours are cells too: a best cell that is not interior has not
     /// been bracketed.
     interior: Vec<bool>,
-    /// `rows × offsets.len()` scores, a ring of the last `rows` frames.
-    history: Vec<f32>,
-    /// Sum of the kept rows per cell.
-    sum: Vec<f64>,
-    rows: usize,
-    len: usize,
-    head: usize,
+    /// Each cell's scores over the last frames.
+    history: CellHistory,
     /// The cell the published translation sits at.
     current: usize,
     centre: usize,
@@ -82,12 +76,8 @@ impl TranslationProfile {
         TranslationProfile {
             interior,
             step_m,
-            history: vec![0.0; rows * offsets.len()],
-            sum: vec![0.0; offsets.len()],
+            history: CellHistory::new(offsets.len(), rows),
             offsets,
-            rows,
-            len: 0,
-            head: 0,
             current: centre,
             centre,
             last_compensation: Matrix3::zeros(),
@@ -99,9 +89,7 @@ impl TranslationProfile {
     /// Forget the evidence and take the published translation as the cells' centre: another path
     /// moved the translation, so the cells no longer sit where the frames were scored.
     pub fn restart(&mut self) {
-        self.len = 0;
-        self.head = 0;
-        self.sum.iter_mut().for_each(|s| *s = 0.0);
+        self.history.restart();
         self.current = self.centre;
         self.motion_sum = Vector3::zeros();
         self.moved_frames = 0;
@@ -118,35 +106,18 @@ impl TranslationProfile {
         alpha: f32,
         moved: Option<Vector3<f64>>,
     ) {
-        if self.rows == 0 {
-            return;
-        }
         if let Some(u) = moved {
             self.motion_sum += u;
             self.moved_frames += 1;
         }
-        let g = self.offsets.len();
-        if self.len == self.rows {
-            let old = &self.history[self.head * g..(self.head + 1) * g];
-            for (s, &o) in self.sum.iter_mut().zip(old) {
-                *s -= o as f64;
-            }
-        }
         let cur = vec3(self.offsets[self.current]);
         let a = compensation(frame, published);
-        let row = &mut self.history[self.head * g..(self.head + 1) * g];
-        row.par_iter_mut()
-            .zip(self.offsets.par_iter())
-            .for_each(|(s, o)| {
-                let p = at_cell(published, &a, vec3(*o) - cur);
-                *s = frame.score(&Projection::new(k, &p), Stage::Fine, alpha);
-            });
+        let offsets = &self.offsets;
+        self.history.push(|i| {
+            let p = at_cell(published, &a, vec3(offsets[i]) - cur);
+            frame.score(&Projection::new(k, &p), Stage::Fine, alpha)
+        });
         self.last_compensation = a;
-        for (s, &v) in self.sum.iter_mut().zip(row.iter()) {
-            *s += v as f64;
-        }
-        self.head = (self.head + 1) % self.rows;
-        self.len = (self.len + 1).min(self.rows);
     }
 
     /// The best cell over the kept frames, when there are at least `min_frames`, it lies at least
@@ -158,7 +129,7 @@ impl TranslationProfile {
         min_move_m: f64,
         z: f64,
     ) -> Option<TranslationProposal> {
-        if self.rows == 0 || self.len < min_frames.max(2) {
+        if self.history.len() < min_frames.max(2) {
             return None;
         }
         // Along the direction the vehicle drives, a translation looks like a time offset between
@@ -172,9 +143,10 @@ impl TranslationProfile {
             along.is_none_or(|u| (vec3(*o) - cur).dot(&u).abs() <= 0.5 * self.step_m)
         };
         // Ties keep the published cell.
+        let sum = self.history.sums();
         let mut best = self.current;
-        for (i, &s) in self.sum.iter().enumerate() {
-            if s > self.sum[best] && across(&self.offsets[i]) {
+        for (i, &s) in sum.iter().enumerate() {
+            if s > sum[best] && across(&self.offsets[i]) {
                 best = i;
             }
         }
@@ -189,24 +161,7 @@ impl TranslationProfile {
         if vec3(shift).norm() < min_move_m {
             return None;
         }
-        let g = self.offsets.len();
-        let n = self.len as f64;
-        let (mut s1, mut s2) = (0.0, 0.0);
-        for r in 0..self.len {
-            let row = &self.history[r * g..(r + 1) * g];
-            let d = (row[best] - row[self.current]) as f64;
-            s1 += d;
-            s2 += d * d;
-        }
-        let mean = s1 / n;
-        let var = (s2 / n - mean * mean).max(0.0) * n / (n - 1.0);
-        let se = (var / n).sqrt();
-        let margin = match (se > 0.0, mean > 0.0) {
-            (true, _) => mean / se,
-            // Every frame the same gain: as sure as the frames can be.
-            (false, true) => f64::INFINITY,
-            (false, false) => 0.0,
-        };
+        let margin = self.history.margin(best, self.current);
         (margin >= z).then_some(TranslationProposal {
             cell: best,
             shift,
