@@ -267,6 +267,7 @@ fn the_daemon_resumes_from_its_persisted_state_and_survives_a_corrupt_one() {
         lidar_sequence: 7,
         accepted_updates: 2,
         prefix: scene.prefix.clone(),
+        time_offset_s: Some(0.007),
     };
     write_state(&state, &persisted).expect("state");
 
@@ -276,7 +277,17 @@ fn the_daemon_resumes_from_its_persisted_state_and_survives_a_corrupt_one() {
         difference(&matrix(&m), &saved).0 < 1e-9,
         "resumed from the state file: {m}"
     );
+    // The JSON extrinsic states no time offset: the persisted estimate is where it resumes.
     daemon.interrupt();
+    let log = daemon.log_text();
+    let up = log
+        .lines()
+        .find(|l| l.contains("calibrator-daemon up"))
+        .unwrap_or_else(|| panic!("no start line:\n{log}"));
+    assert!(
+        up.contains("time_offset_ms=\"7.0\"") && up.contains("estimated"),
+        "resumed at another offset: {up}"
+    );
 
     // A torn state file: fall back to --initial-extrinsic, warn, keep running.
     let bytes = std::fs::read(&state).expect("state bytes");

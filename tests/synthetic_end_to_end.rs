@@ -92,27 +92,36 @@ fn without_drift_the_published_extrinsic_stays_put() {
     assert!(mean_axis_deg(&r.errors, 0) < 0.05);
 }
 
+/// Frames `frames` of `source` through `est`, each frame's report.
+fn reports(
+    est: &mut calib_core::Estimator,
+    source: &FrameSource,
+    frames: impl Iterator<Item = usize>,
+) -> Vec<calib_core::FrameReport> {
+    frames
+        .map(|f| {
+            let fr = source.load(f).expect("frame loads");
+            est.update(
+                &fr.image.view(),
+                &calib_core::ScanView::new(&fr.scan),
+                fr.stamp_s,
+                f as u64,
+            )
+            .expect("valid frame")
+        })
+        .collect()
+}
+
 /// The scans merged into the local map on each frame, frames `skip` apart.
 fn merged_scans(skip: usize) -> Vec<usize> {
     let source = FrameSource::synthetic(1, 16);
     let t = source.t_calib();
     let mut est = calib_core::Estimator::new(source.estimator_config(), source.intrinsics(), t);
-    (0..16)
-        .step_by(skip)
-        .map(|f| {
-            let fr = source.load(f).expect("frame loads");
-            let r = est
-                .update(
-                    &fr.image.view(),
-                    &calib_core::ScanView::new(&fr.scan),
-                    fr.stamp_s,
-                    f as u64,
-                )
-                .expect("valid frame");
-            match r.local_map {
-                calib_core::LocalMapStatus::Registered { scans, .. } => scans,
-                calib_core::LocalMapStatus::Reset(_) => 1,
-            }
+    reports(&mut est, &source, (0..16).step_by(skip))
+        .iter()
+        .map(|r| match r.local_map {
+            calib_core::LocalMapStatus::Registered { scans, .. } => scans,
+            calib_core::LocalMapStatus::Reset(_) => 1,
         })
         .collect()
 }
@@ -124,4 +133,43 @@ fn the_local_map_spans_the_same_time_when_frames_are_skipped() {
     // Every other frame (a daemon shedding under load): the scan and the one before it, 0.2 s,
     // not the 0.4 s three scans would span.
     assert_eq!(merged_scans(2)[..6], [1, 2, 2, 2, 2, 2]);
+}
+
+/// The time offset the estimator ends at on the synthetic street (whose camera exposes as the
+/// LiDAR faces it: 0 exactly), started from `start_s` and told the rig does not state it.
+fn estimated_time_offset(start_s: f64, frames: usize) -> (f64, f64) {
+    let source = FrameSource::synthetic(1, frames);
+    let mut cfg = source.estimator_config();
+    (cfg.lidar.image_delay_s, cfg.lidar.image_delay_known) = (start_s, false);
+    let t = source.t_calib();
+    let mut est = calib_core::Estimator::new(cfg, source.intrinsics(), t);
+    let worst = reports(&mut est, &source, 0..frames)
+        .iter()
+        .map(|r| calib_core::geometry::PoseError::between(&r.extrinsic, &t).max_axis_deg())
+        .fold(0.0, f64::max);
+    (est.time_offset_s(), worst)
+}
+
+#[test]
+fn an_unknown_time_offset_is_estimated_from_the_scene() {
+    // 12 ms off: 12 cm of travel at the street's 10 m/s, what a translation along it would look like.
+    let (end, worst) = estimated_time_offset(0.012, 60);
+    eprintln!(
+        "from 12 ms: {:+.1} ms, rotation within {worst:.3}°",
+        end * 1e3
+    );
+    assert!(
+        end.abs() <= 0.0015,
+        "started 12 ms off, ended at {:+.1} ms",
+        end * 1e3
+    );
+    assert!(worst < 0.15, "the rotation moved {worst:.3}° meanwhile");
+    // Started right, it stays.
+    let (end, _) = estimated_time_offset(0.0, 60);
+    eprintln!("from 0 ms: {:+.1} ms", end * 1e3);
+    assert!(
+        end.abs() <= 0.0015,
+        "started right, ended at {:+.1} ms",
+        end * 1e3
+    );
 }

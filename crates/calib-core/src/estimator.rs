@@ -15,6 +15,7 @@ pub use crate::local_map::{LocalMapStatus, MountJump, ResetReason};
 use crate::persistence::Persistence;
 use crate::score::{Stage, WindowFrame};
 use crate::search::{Bounds, Neighbourhood, Searcher};
+use crate::time_offset::TimeOffsetProfile;
 use crate::translation::TranslationProfile;
 
 pub use crate::config::{EstimatorConfig, SetError, UnknownKey};
@@ -120,6 +121,8 @@ pub struct FrameReport {
     /// suspicion, not a verdict (the gate's other tests decide that). The daemon's CPU budget
     /// looks at every frame while there is one.
     pub window_disagrees: bool,
+    /// The LiDAR-to-image time offset in effect after this frame ([`Estimator::time_offset_s`]).
+    pub time_offset_s: f64,
 }
 
 /// The output of the feature stages, input of [`Estimator::search`].
@@ -241,6 +244,8 @@ pub struct Estimator {
     spare: usize,
     searcher: Searcher,
     translation: TranslationProfile,
+    /// The time offset's estimate, where the rig does not state it (see `image_delay_known`).
+    time_offset: TimeOffsetProfile,
     /// The window optima of the last frames, for the window gate's persistence test.
     persistence: Persistence,
     /// The last [`WindowFrame::id`] given.
@@ -294,6 +299,11 @@ impl Estimator {
                 cfg.translation_step_m,
                 cfg.translation_frames,
             ),
+            time_offset: TimeOffsetProfile::new(if cfg.lidar.image_delay_known {
+                0
+            } else {
+                cfg.translation_frames
+            }),
             persistence: Persistence::default(),
             next_frame_id: 0,
             row_start: 0,
@@ -327,6 +337,12 @@ impl Estimator {
         self.accepted
     }
 
+    /// The LiDAR-to-image time offset the sweeps are de-skewed to (seconds, see `image_delay_s`):
+    /// the configured one, or where the rig does not state it, the online estimate.
+    pub fn time_offset_s(&self) -> f64 {
+        self.cfg.lidar.image_delay_s
+    }
+
     /// Restart from a given extrinsic (persisted state), keeping the search bounds of the initial one.
     pub fn set_extrinsic(&mut self, t: Pose) {
         self.accepted = t;
@@ -346,6 +362,7 @@ impl Estimator {
         self.mount_frames = 0;
         self.pending_jump = None;
         self.persistence.clear();
+        self.time_offset.restart();
         self.local.reset();
     }
 
@@ -582,6 +599,7 @@ impl Estimator {
             grey_share: 0.0,
             climbed_ahead: false,
             window_disagrees: false,
+            time_offset_s: self.cfg.lidar.image_delay_s,
         };
         if nh + nv < self.cfg.min_points || image.segments_kept < self.cfg.min_segments {
             return report;
@@ -704,8 +722,47 @@ impl Estimator {
             report.update = Some(v.source);
             published = v.neighbourhood;
         }
+        report.time_offset_s = self.estimate_time_offset(report.update, fresh);
         self.conclude(&mut report, &published, carry, gate.optimum, fresh);
         report
+    }
+
+    /// Observes the newest frame for the time offset's estimate and takes a change of it when no
+    /// path changed the extrinsic on this frame; returns the offset in effect. The frames scored
+    /// before a correction of the rotation stay: each compared the offsets about one pose.
+    fn estimate_time_offset(&mut self, update: Option<UpdateSource>, fresh: bool) -> f64 {
+        if self.cfg.lidar.image_delay_known {
+            return self.cfg.lidar.image_delay_s;
+        }
+        let velocity = self.local.velocity();
+        // As the translation path: a sweep that moved less than one lattice step tells little.
+        let moved = velocity.0.norm() / self.cfg.lidar.rate_hz > self.cfg.translation_step_m;
+        if fresh
+            && moved
+            && let Some(&newest) = self.order.last()
+        {
+            self.time_offset.observe(
+                &self.frames[newest],
+                &self.k,
+                &self.accepted,
+                self.cfg.alpha,
+                velocity,
+            );
+        }
+        if update.is_none()
+            && let Some(p) = self
+                .time_offset
+                .proposal(self.cfg.translation_min_frames, self.cfg.translation_z)
+        {
+            // Beyond half a sweep the image would pair with another scan.
+            let bound = 0.5 / self.cfg.lidar.rate_hz;
+            let s = (self.cfg.lidar.image_delay_s + p.shift_s).clamp(-bound, bound);
+            self.cfg.lidar.image_delay_s = s;
+            self.local.set_image_delay(s);
+            self.time_offset.restart();
+            self.translation.restart();
+        }
+        self.cfg.lidar.image_delay_s
     }
 
     /// The verdict and state of a searched frame, and what the next frames keep of it: the

@@ -22,6 +22,7 @@ pub mod persistence;
 pub mod score;
 pub mod search;
 pub mod spacing;
+pub mod time_offset;
 pub mod translation;
 
 pub use camera::{Camera, CameraModel, Undistortion};

@@ -417,6 +417,11 @@ impl LidarFeatures {
         &self.cfg
     }
 
+    /// The time offset the sweeps are de-skewed to from the next scan on (see `image_delay_s`).
+    pub fn set_image_delay(&mut self, s: f64) {
+        self.cfg.image_delay_s = s;
+    }
+
     /// Undo the sweep's motion distortion on extracted line points: a point at azimuth `θ` was measured
     /// `δt = ∓wrap(θ − trigger) / (2π · rate)` (− for a clockwise sweep) after the moment the camera fired (the sensor faced
     /// `trigger_azimuth`), while the sensor moved by `motion` per `period_s`. At 10 m/s the uncorrected

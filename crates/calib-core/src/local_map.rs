@@ -147,6 +147,21 @@ impl LocalMap {
         &self.odometry.motion
     }
 
+    /// The last registration's motion as a velocity (per second: translation, rotation vector).
+    pub(crate) fn velocity(&self) -> (nalgebra::Vector3<f64>, nalgebra::Vector3<f64>) {
+        let m = &self.odometry.motion;
+        let period = motion_span_s(self.odometry.motion_dt_s, self.lidar.config().rate_hz);
+        (
+            m.translation.vector / period,
+            m.rotation.scaled_axis() / period,
+        )
+    }
+
+    /// See [`crate::lidar_features::LidarFeatures::set_image_delay`].
+    pub(crate) fn set_image_delay(&mut self, s: f64) {
+        self.lidar.set_image_delay(s);
+    }
+
     /// The scan's line points, its registration onto the previous scan (de-skewed by the motion),
     /// and `merged`: the stored scans of the last sweeps' span in the newest one's coordinates.
     pub(crate) fn ingest(

@@ -320,6 +320,50 @@ fn project_chunk(
     }
 }
 
+/// Frames drawn for tests: maps that peak where known lines project.
+#[cfg(test)]
+pub(crate) mod fixtures {
+    use super::WindowFrame;
+    use crate::geometry::Intrinsics;
+    use crate::image_features::{HORIZONTAL, VERTICAL};
+
+    /// A camera of 1000 × 400 px, 700 px focal length.
+    pub const K: Intrinsics = Intrinsics {
+        fx: 700.0,
+        fy: 700.0,
+        cx: 500.0,
+        cy: 200.0,
+        width: 1000,
+        height: 400,
+    };
+
+    /// A frame of `k`'s size (room for `capacity` points a cloud) whose fine maps peak (a Gaussian
+    /// of 2 px) on the columns of `poles` and the rows of `rails`, each `(offset, depth)` in metres
+    /// as seen from a camera at the LiDAR's place; no points yet.
+    pub fn poles_and_rails(
+        k: &Intrinsics,
+        poles: &[(f64, f64)],
+        rails: &[(f64, f64)],
+        capacity: usize,
+    ) -> WindowFrame {
+        let (w, h) = (k.width as usize, k.height as usize);
+        let mut f = WindowFrame::new(w, h, capacity);
+        let cols: Vec<f64> = poles.iter().map(|&(x, z)| k.cx + k.fx * x / z).collect();
+        let rows: Vec<f64> = rails.iter().map(|&(y, z)| k.cy + k.fy * y / z).collect();
+        let near =
+            |v: f64, lines: &[f64]| lines.iter().map(|l| (v - l).abs()).fold(f64::MAX, f64::min);
+        for r in 0..h {
+            for c in 0..w {
+                let dv = near(c as f64, &cols);
+                let dh = near(r as f64, &rows);
+                f.maps.fine[VERTICAL].set(r * w + c, (-dv * dv / 8.0).exp() as f32);
+                f.maps.fine[HORIZONTAL].set(r * w + c, (-dh * dh / 8.0).exp() as f32);
+            }
+        }
+        f
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -239,23 +239,12 @@ fn vec3(a: [f64; 3]) -> Vector3<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::image_features::{HORIZONTAL, VERTICAL};
-
-    const K: Intrinsics = Intrinsics {
-        fx: 700.0,
-        fy: 700.0,
-        cx: 500.0,
-        cy: 200.0,
-        width: 1000,
-        height: 400,
-    };
+    use crate::score::fixtures::{K, poles_and_rails};
 
     /// Poles (vertical lines) and rails (horizontal lines) at 5 m and at 25 m, seen by a camera at
     /// the LiDAR's place (`T_cam_lidar` the identity): the maps are drawn where the lines project,
     /// and frame `j` keeps every `(j % 3) + 1`-th point, so the frames are alike but not equal.
     fn frame(j: usize) -> WindowFrame {
-        let (w, h) = (K.width as usize, K.height as usize);
-        let mut f = WindowFrame::new(w, h, 4000);
         let poles = [
             (-3.0, 5.0),
             (2.8, 5.0),
@@ -265,18 +254,7 @@ mod tests {
             (7.0, 25.0),
         ];
         let rails = [(-0.5, 5.0), (0.8, 5.0), (-3.0, 25.0), (2.0, 25.0)];
-        let cols: Vec<f64> = poles.iter().map(|&(x, z)| K.cx + K.fx * x / z).collect();
-        let rows: Vec<f64> = rails.iter().map(|&(y, z)| K.cy + K.fy * y / z).collect();
-        let near =
-            |v: f64, lines: &[f64]| lines.iter().map(|l| (v - l).abs()).fold(f64::MAX, f64::min);
-        for r in 0..h {
-            for c in 0..w {
-                let dv = near(c as f64, &cols);
-                let dh = near(r as f64, &rows);
-                f.maps.fine[VERTICAL].set(r * w + c, (-dv * dv / 8.0).exp() as f32);
-                f.maps.fine[HORIZONTAL].set(r * w + c, (-dh * dh / 8.0).exp() as f32);
-            }
-        }
+        let mut f = poles_and_rails(&K, &poles, &rails, 4000);
         let every = j % 3 + 1;
         for (i, s) in (0..60).step_by(every).enumerate() {
             let s = s as f64 / 60.0 - 0.5;

@@ -79,7 +79,8 @@ impl std::error::Error for SourceError {}
 /// after the scan's forward stamp (drive 0013); the exposure lies in between. Measured on drive 0013
 /// with nothing drifting (`scene_optimum`): de-skewing the sweep to 0 / 5 / 10.5 ms after the
 /// trigger puts the drive's translation optimum at z −6 / 0 / +6 cm from the calibration (the car
-/// drives about 11 m/s), so 5 ms.
+/// drives about 11 m/s), so 5 ms. The online estimate (`calib_core::time_offset`), left to find it
+/// from 0, ends at 5.0 ms on frames 0–35 and 3.0 ms on 36–71 with nothing drifting.
 pub const KITTI_IMAGE_DELAY_S: f64 = 0.005;
 
 impl FrameSource {

@@ -286,6 +286,7 @@ fn run(args: Args) -> Result<()> {
                 LocalMapStatus::Registered { iterations, .. } => iterations,
                 LocalMapStatus::Reset(_) => 0,
             },
+            time_offset_s: rep.time_offset_s,
         });
     }
     let events: Vec<u64> = drift.events.iter().map(|e| e.0).collect();

@@ -48,6 +48,9 @@ pub struct FrameRecord {
     pub segments: usize,
     /// NDT's iterations registering this scan onto the last (0: the local map started afresh).
     pub ndt_iterations: usize,
+    /// The LiDAR-to-image time offset in effect after this frame (seconds): the rig's, or the
+    /// estimate where the rig does not state it (`Estimator::time_offset_s`).
+    pub time_offset_s: f64,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -77,6 +80,8 @@ pub struct Summary {
     pub ahead_ms_p50: f64,
     pub ahead_ms_p99: f64,
     pub updates_published: usize,
+    /// The LiDAR-to-image time offset after the last frame (seconds).
+    pub time_offset_s: f64,
     /// Per publishing test, over the counted frames: how often it published and what its changes did.
     pub updates_by_source: std::collections::BTreeMap<String, SourceSummary>,
     pub states: std::collections::BTreeMap<String, usize>,
@@ -268,6 +273,7 @@ impl Summary {
             ahead_ms_p50: percentile(&ahead, 0.5),
             ahead_ms_p99: percentile(&ahead, 0.99),
             updates_published: records.iter().filter(|r| r.updated).count(),
+            time_offset_s: records.last().map_or(0.0, |r| r.time_offset_s),
             updates_by_source: by_source,
             states,
             events,
@@ -323,6 +329,11 @@ impl Summary {
             w,
             "  between frames, the next refinement climb (ms): p50 {:.1}  p99 {:.1}",
             self.ahead_ms_p50, self.ahead_ms_p99
+        )?;
+        writeln!(
+            w,
+            "  LiDAR-to-image time offset at the end (ms): {:.1}",
+            self.time_offset_s * 1e3
         )?;
         writeln!(
             w,
@@ -390,6 +401,7 @@ mod tests {
             points_v: 0,
             segments: 0,
             ndt_iterations: 0,
+            time_offset_s: 0.0,
         }
     }
 

@@ -93,8 +93,8 @@ pub fn read_config(
 
 /// The estimator's defaults for the rig `--initial-extrinsic` names: a KITTI drive folder's rig has
 /// its camera's timing ([`calib_datasets::KITTI_IMAGE_DELAY_S`]); a JSON file says nothing about
-/// timing (set `image_delay_s` in `[estimator]`): until it is set, the translation along the
-/// direction of travel is held.
+/// timing (set `image_delay_s` in `[estimator]` to state it): until it is set, the estimator
+/// estimates it online and holds the translation along the direction of travel.
 pub fn rig_defaults(initial_extrinsic: Option<&Path>) -> EstimatorConfig {
     let mut cfg = EstimatorConfig::default();
     if initial_extrinsic.is_some_and(Path::is_dir) {

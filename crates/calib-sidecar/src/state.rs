@@ -1,5 +1,5 @@
-//! The daemon's persisted state: the last accepted extrinsic, so that a restart (or a crash) resumes
-//! from it. The one place bincode is used.
+//! The daemon's persisted state: the last accepted extrinsic (and the estimated time offset), so
+//! that a restart (or a crash) resumes from it. The one place bincode is used.
 //!
 //! File layout: `b"CALS"`, format version (u32 LE), body length (u32 LE), bincode body, CRC-32 of the
 //! body (u32 LE). Written to `<file>.tmp`, synced, then renamed over the file: a crash leaves either
@@ -12,8 +12,8 @@ use std::path::{Path, PathBuf};
 use bincode::{Decode, Encode};
 
 const MAGIC: &[u8; 4] = b"CALS";
-/// Bumped when [`PersistedState`] changes.
-pub const FORMAT_VERSION: u32 = 1;
+/// Bumped when [`PersistedState`] changes; version 1 (without the time offset) is still read.
+pub const FORMAT_VERSION: u32 = 2;
 const HEADER: usize = 12;
 
 #[derive(Clone, Debug, PartialEq, Encode, Decode)]
@@ -27,6 +27,31 @@ pub struct PersistedState {
     pub accepted_updates: u64,
     /// The deployment prefix that wrote it.
     pub prefix: String,
+    /// The LiDAR-to-image time offset estimated online (seconds), when the rig states none.
+    pub time_offset_s: Option<f64>,
+}
+
+/// Format version 1's body.
+#[derive(Decode)]
+struct PersistedStateV1 {
+    t_cam_lidar: [f64; 16],
+    confidence: f64,
+    lidar_sequence: u64,
+    accepted_updates: u64,
+    prefix: String,
+}
+
+impl From<PersistedStateV1> for PersistedState {
+    fn from(s: PersistedStateV1) -> Self {
+        PersistedState {
+            t_cam_lidar: s.t_cam_lidar,
+            confidence: s.confidence,
+            lidar_sequence: s.lidar_sequence,
+            accepted_updates: s.accepted_updates,
+            prefix: s.prefix,
+            time_offset_s: None,
+        }
+    }
 }
 
 /// Why a state file could not be used.
@@ -81,9 +106,9 @@ pub fn decode(bytes: &[u8]) -> Result<PersistedState, String> {
     let u32_at =
         |i: usize| u32::from_le_bytes([bytes[i], bytes[i + 1], bytes[i + 2], bytes[i + 3]]);
     let version = u32_at(4);
-    if version != FORMAT_VERSION {
+    if version != FORMAT_VERSION && version != 1 {
         return Err(format!(
-            "format version {version}, this build reads {FORMAT_VERSION}"
+            "format version {version}, this build reads 1 to {FORMAT_VERSION}"
         ));
     }
     let len = u32_at(8) as usize;
@@ -98,8 +123,14 @@ pub fn decode(bytes: &[u8]) -> Result<PersistedState, String> {
     if crc32fast::hash(body) != crc {
         return Err("checksum mismatch".into());
     }
-    let (state, used): (PersistedState, usize) =
-        bincode::decode_from_slice(body, config()).map_err(|e| format!("undecodable body: {e}"))?;
+    let undecodable = |e: bincode::error::DecodeError| format!("undecodable body: {e}");
+    let (state, used): (PersistedState, usize) = if version == 1 {
+        let (v1, used): (PersistedStateV1, usize) =
+            bincode::decode_from_slice(body, config()).map_err(undecodable)?;
+        (v1.into(), used)
+    } else {
+        bincode::decode_from_slice(body, config()).map_err(undecodable)?
+    };
     if used != len {
         return Err(format!("body has {} trailing bytes", len - used));
     }
@@ -107,6 +138,9 @@ pub fn decode(bytes: &[u8]) -> Result<PersistedState, String> {
         || calib_core::geometry::pose_from_row_major(&state.t_cam_lidar).is_none()
     {
         return Err("stored T_cam_lidar is not a finite rigid transform".into());
+    }
+    if state.time_offset_s.is_some_and(|t| !t.is_finite()) {
+        return Err("stored time_offset_s is not finite".into());
     }
     Ok(state)
 }
@@ -176,6 +210,7 @@ mod tests {
             lidar_sequence: 41,
             accepted_updates: 3,
             prefix: "calib".into(),
+            time_offset_s: Some(0.004),
         }
     }
 
@@ -203,6 +238,36 @@ mod tests {
         let mut not_rigid = sample();
         not_rigid.t_cam_lidar[0] = 2.0;
         assert!(decode(&encode(&not_rigid)).is_err());
+    }
+
+    #[test]
+    fn a_version_1_file_is_read_without_a_time_offset() {
+        let s = sample();
+        let body = bincode::encode_to_vec(
+            (
+                &s.t_cam_lidar,
+                s.confidence,
+                s.lidar_sequence,
+                s.accepted_updates,
+                &s.prefix,
+            ),
+            config(),
+        )
+        .expect("encodes");
+        let mut b = Vec::new();
+        b.extend_from_slice(MAGIC);
+        b.extend_from_slice(&1u32.to_le_bytes());
+        b.extend_from_slice(&(body.len() as u32).to_le_bytes());
+        b.extend_from_slice(&body);
+        b.extend_from_slice(&crc32fast::hash(&body).to_le_bytes());
+        let read = decode(&b).expect("version 1 reads");
+        assert_eq!(read.time_offset_s, None);
+        assert_eq!(read.t_cam_lidar, s.t_cam_lidar);
+        assert_eq!(read.prefix, s.prefix);
+        // A future version is refused, naming both.
+        b[4] = 3;
+        let e = decode(&b).expect_err("version 3 refused");
+        assert!(e.contains('3') && e.contains("1 to 2"), "{e}");
     }
 
     proptest! {

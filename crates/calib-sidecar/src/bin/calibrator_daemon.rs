@@ -68,8 +68,9 @@ struct Args {
     #[arg(long, conflicts_with = "rig")]
     initial_extrinsic: Option<PathBuf>,
     /// A rig file (rig.json, an OpenCalib calib.txt or intrinsic/extrinsic folder): its T_cam_lidar is
-    /// the initial extrinsic, its time_offset_s the image's timing. The camera model itself comes
-    /// with the producer's camera info.
+    /// the initial extrinsic, its time_offset_s the image's timing (without one it is estimated
+    /// online and logged with each frame). The camera model itself comes with the producer's camera
+    /// info.
     #[arg(long)]
     rig: Option<PathBuf>,
     /// Persisted state (the last accepted extrinsic, written atomically on every accept, restored at
@@ -134,8 +135,12 @@ impl Stamped for Scan {
     }
 }
 
-/// Where the daemon starts from, and why.
-fn initial_extrinsic(args: &Args, state_path: &std::path::Path) -> Result<(Pose, u64)> {
+/// Where the daemon starts from, and why: the extrinsic, the accepted updates before, and the
+/// time offset estimated before (when the persisted state holds one).
+fn initial_extrinsic(
+    args: &Args,
+    state_path: &std::path::Path,
+) -> Result<(Pose, u64, Option<f64>)> {
     let fallback = || -> Result<Pose> {
         match (&args.initial_extrinsic, &args.rig) {
             (Some(p), _) => Ok(read_initial_extrinsic(p)?),
@@ -147,7 +152,7 @@ fn initial_extrinsic(args: &Args, state_path: &std::path::Path) -> Result<(Pose,
     };
     if args.reset {
         tracing::info!("--reset: ignoring persisted state");
-        return Ok((fallback()?, 0));
+        return Ok((fallback()?, 0, None));
     }
     match read_state(state_path) {
         Ok(s) => {
@@ -157,9 +162,10 @@ fn initial_extrinsic(args: &Args, state_path: &std::path::Path) -> Result<(Pose,
                 path = %state_path.display(),
                 lidar_sequence = s.lidar_sequence,
                 accepted_updates = s.accepted_updates,
+                time_offset_s = s.time_offset_s,
                 "resuming from persisted state"
             );
-            Ok((t, s.accepted_updates))
+            Ok((t, s.accepted_updates, s.time_offset_s))
         }
         Err(e) => {
             if state_path.exists() {
@@ -169,7 +175,7 @@ fn initial_extrinsic(args: &Args, state_path: &std::path::Path) -> Result<(Pose,
             } else {
                 tracing::info!(path = %state_path.display(), "no persisted state yet");
             }
-            Ok((fallback()?, 0))
+            Ok((fallback()?, 0, None))
         }
     }
 }
@@ -180,7 +186,7 @@ fn run(args: Args) -> Result<()> {
         Some(r) => rig_file_defaults(&calib_datasets::Rig::read(r)?),
         None => rig_defaults(args.initial_extrinsic.as_deref()),
     };
-    let (dcfg, ecfg) = match &args.config {
+    let (dcfg, mut ecfg) = match &args.config {
         Some(p) => read_config(p, rig)?,
         None => (DaemonConfig::default(), rig),
     };
@@ -188,7 +194,13 @@ fn run(args: Args) -> Result<()> {
         .state
         .clone()
         .unwrap_or_else(|| default_path(prefix.as_str()));
-    let (initial, accepted_before) = initial_extrinsic(&args, &state_path)?;
+    let (initial, accepted_before, time_offset) = initial_extrinsic(&args, &state_path)?;
+    // An estimate resumes where it was; a stated offset stays as stated.
+    if let Some(t) = time_offset
+        && !ecfg.lidar.image_delay_known
+    {
+        ecfg.lidar.image_delay_s = t;
+    }
 
     let setup = calib_ipc::setup::node(&prefix, "calibrator-daemon")?;
     let opener = Opener::new(&setup.node, &setup.config, &prefix);
@@ -198,6 +210,8 @@ fn run(args: Args) -> Result<()> {
         prefix = %prefix,
         state = %state_path.display(),
         schema = SCHEMA_VERSION,
+        time_offset_ms = format!("{:.1}", ecfg.lidar.image_delay_s * 1e3),
+        time_offset = if ecfg.lidar.image_delay_known { "stated" } else { "estimated" },
         "calibrator-daemon up; waiting for camera info and frames"
     );
 
@@ -790,6 +804,9 @@ fn worker_loop(
     let mut lead_ns = 0u64;
     let mut out = Outgoing::new(&ctx, &ctx.initial);
     let mut accepted = ctx.accepted_before;
+    // The estimated time offset as last persisted (a stated one is never persisted).
+    let estimating_offset = !ctx.ecfg.lidar.image_delay_known;
+    let mut persisted_offset = ctx.ecfg.lidar.image_delay_s;
     let mut window: std::collections::VecDeque<u64> = std::collections::VecDeque::new();
     let mut budget = CpuBudget::new(ctx.dcfg.cpu_budget, ctx.ecfg.local_map_scans);
     let mut degrader = Degrader::new();
@@ -1063,17 +1080,21 @@ fn worker_loop(
             confidence = format!("{:.2}", rep.confidence),
             update = rep.update.map_or("none", |u| u.name()),
             miscalibrated = rep.miscalibrated,
+            time_offset_ms = format!("{:.1}", rep.time_offset_s * 1e3),
             update_ms = format!("{:.1}", us(sh.publish_stamp_ns, t_pub) as f64 / 1e3),
             coarse = detail == Detail::Coarse,
             "frame"
         );
-        if rep.update.is_some() {
+        let offset_moved = estimating_offset && rep.time_offset_s != persisted_offset;
+        if rep.update.is_some() || offset_moved {
+            persisted_offset = rep.time_offset_s;
             let s = PersistedState {
                 t_cam_lidar: pose_to_row_major(&rep.extrinsic),
                 confidence: rep.confidence,
                 lidar_sequence: sh.sequence,
                 accepted_updates: accepted,
                 prefix: ctx.prefix.clone(),
+                time_offset_s: estimating_offset.then_some(rep.time_offset_s),
             };
             if let Err(err) = write_state(&ctx.state_path, &s) {
                 tracing::warn!("persisting the accepted extrinsic failed: {err}");
