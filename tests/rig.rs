@@ -254,6 +254,70 @@ fn per_point_times_in_a_pcd_deskew_without_a_sweep_model() {
     );
 }
 
+/// KITTI frames 0–35 as a folder whose rig states no time offset, nothing drifting, 3 loops: the
+/// online estimate starts at 0 and finds the 5 ms the KITTI reader states (measured on this drive
+/// from where its translation optimum sits, `KITTI_IMAGE_DELAY_S`), and nothing moves meanwhile.
+#[test]
+fn an_unstated_time_offset_is_found_on_kitti_and_moves_nothing() {
+    let drive = kitti_drive();
+    let dir = scratch("unstated-offset");
+    let folder = dir.join("frames");
+    let rig = write_frames_dir(&drive, &folder, 0..36, ScanFiles::Bin);
+    let mut r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&rig).expect("rig.json")).expect("rig JSON");
+    r.as_object_mut()
+        .expect("an object")
+        .remove("time_offset_s")
+        .expect("the fixture states an offset");
+    std::fs::write(&rig, r.to_string()).expect("rig.json");
+    let out = dir.join("out");
+    let path = |p: &Path| p.to_str().expect("utf-8").to_string();
+    let report = eval(&[
+        "--rig",
+        &path(&rig),
+        "--frames-dir",
+        &path(&folder),
+        "--loops",
+        "3",
+        "--out",
+        &path(&out),
+    ]);
+    let offsets: Vec<f64> = frames(&report)
+        .iter()
+        .map(|f| f["time_offset_s"].as_f64().expect("time_offset_s"))
+        .collect();
+    let end = report["summary"]["time_offset_s"]
+        .as_f64()
+        .expect("summary");
+    eprintln!(
+        "time offset: {:.1} ms at the start, {:.1} ms at the end",
+        offsets[0] * 1e3,
+        end * 1e3
+    );
+    assert_eq!(offsets[0], 0.0, "the estimate starts at 0");
+    assert!(
+        (end - calib_datasets::KITTI_IMAGE_DELAY_S).abs() <= 0.0015,
+        "ended at {:.1} ms",
+        end * 1e3
+    );
+    let worst = frames(&report).iter().map(rot_err).fold(0.0, f64::max);
+    let worst_t = frames(&report)
+        .iter()
+        .map(|f| {
+            let t = f["trans_err_m"].as_array().expect("trans_err_m");
+            t.iter()
+                .map(|v| v.as_f64().expect("number").powi(2))
+                .sum::<f64>()
+                .sqrt()
+        })
+        .fold(0.0, f64::max);
+    assert!(
+        worst < 0.05 && worst_t < 0.005,
+        "a calibrated rig moved {worst:.3}° / {:.1} cm",
+        worst_t * 100.0
+    );
+}
+
 /// KITTI frames 0–35 with their images distorted by a strong OpenCV lens (KITTI's own raw camera
 /// 02's coefficients, k1 −0.37) and by a fisheye one, each rig file saying so: under the paper's
 /// drift (seeds 1–3, 3 loops: one seed's single run differs by whichever frame an update comes on)
