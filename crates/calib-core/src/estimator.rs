@@ -728,11 +728,18 @@ impl Estimator {
     }
 
     /// Observes the newest frame for the time offset's estimate and takes a change of it when no
-    /// path changed the extrinsic on this frame; returns the offset in effect. The frames scored
-    /// before a correction of the rotation stay: each compared the offsets about one pose.
+    /// path changed the extrinsic on this frame; returns the offset in effect. A correction the
+    /// image or the odometry made restarts the evidence: frames scored about a rotation that was
+    /// wrong prefer whatever offset hides some of its error (16 rings under drift, kept across
+    /// corrections, walked to −12 ms on 3 of 12 runs).
     fn estimate_time_offset(&mut self, update: Option<UpdateSource>, fresh: bool) -> f64 {
         if self.cfg.lidar.image_delay_known {
             return self.cfg.lidar.image_delay_s;
+        }
+        if update
+            .is_some_and(|u| !matches!(u, UpdateSource::Refinement | UpdateSource::Translation))
+        {
+            self.time_offset.restart();
         }
         let velocity = self.local.velocity();
         // As the translation path: a sweep that moved less than one lattice step tells little.
